@@ -1,0 +1,158 @@
+"""DEnet benchmark on 2 CPU threads: paper-preset training step and inference, and the tiny training step.
+
+Usage: python benchmarks/bench_denet.py [--phases matmul,train,infer,tiny] [--reps 3] [--no-attention]
+
+Each phase runs in a fresh subprocess, so its peak memory is its own. Memory is the process's peak
+resident set size, `resource.getrusage(RUSAGE_SELF).ru_maxrss` (the whole Python process: interpreter,
+torch libraries, model, activations); `above model` subtracts the RSS measured just before the first step
+(after imports, model construction and input creation). Times are the median of `--reps` steps after one
+warm-up step. Training step = forward through all 4 DEnet heads and (when `bsdual.confnet.Branch` exists)
+the Confnet on each U-Net head, backward of a plain sum of every head output, Adam step.
+FLOPs are counted from the convolution shapes (forward hooks); a training step is counted as 3x the
+forward convolution FLOPs (forward, input gradient, weight gradient).
+"""
+import argparse, json, resource, statistics, subprocess, sys, time
+
+import torch
+
+
+def rss_mb():
+    "Current resident set size in MiB (Linux /proc)."
+    with open('/proc/self/statm') as f:
+        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+
+
+def peak_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def conv_flops(model, run):
+    "Forward FLOPs (2 x MACs) of every Conv2d/Conv3d/ConvTranspose3d/Conv1d during `run()`."
+    total = [0]
+    def hook(m, inp, out):
+        w = m.weight
+        k = w[0].numel() if not isinstance(m, torch.nn.ConvTranspose3d) else w.shape[1] * w[0, 0].numel()
+        if isinstance(m, torch.nn.ConvTranspose3d):       # every input voxel meets every tap
+            total[0] += 2 * inp[0].numel() * w.shape[1] * w[0, 0].numel()
+        else:
+            total[0] += 2 * out.numel() * k
+    hs = [m.register_forward_hook(hook) for m in model.modules()
+          if isinstance(m, (torch.nn.Conv1d, torch.nn.Conv2d, torch.nn.Conv3d, torch.nn.ConvTranspose3d))]
+    with torch.no_grad():
+        run()
+    for h in hs: h.remove()
+    return total[0]
+
+
+def build(preset, attention=True):
+    from bsdual.config import load_preset
+    cfg = load_preset(preset) if attention else load_preset(preset, attention=False)
+    torch.manual_seed(0)
+    try:
+        from bsdual.confnet import Branch
+        return cfg, Branch(cfg), True
+    except ImportError:
+        from bsdual.denet import DEnet
+        return cfg, DEnet(cfg), False
+
+
+def timed(fn, reps):
+    fn()                                                   # warm-up
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter(); fn(); ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def phase_matmul(args):
+    n = 4096
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    t = timed(lambda: a @ b, 5)
+    return {'matmul_gflops': 2 * n ** 3 / t / 1e9}
+
+
+def phase_train(args, preset='paper', H=256, W=256, B=1):
+    cfg, model, with_conf = build(preset, not args.no_attention)
+    if preset != 'paper': H, W, B = cfg.crop_h, cfg.crop_w, cfg.batch_size
+    g = torch.Generator().manual_seed(0)
+    l, r = torch.rand(B, 3, H, W, generator=g), torch.rand(B, 3, H, W, generator=g)
+    model.train()
+    flops = conv_flops(model, lambda: model(l, r))
+    opt = torch.optim.Adam(model.parameters(), 1e-3)
+    base = rss_mb()
+    def step():
+        opt.zero_grad(set_to_none=True)
+        heads = model(l, r)
+        loss = sum(v.float().mean() for h in heads for v in h.values())
+        loss.backward()
+        opt.step()
+    t = timed(step, args.reps)
+    return {'preset': preset, 'size': f'{B}x3x{H}x{W}', 'S': cfg.max_disp, 'attention': cfg.attention,
+            'confnet': with_conf, 'train_step_s': t, 'peak_rss_mb': peak_mb(), 'rss_before_mb': base,
+            'train_gflop': 3 * flops / 1e9, 'gflops': 3 * flops / t / 1e9}
+
+
+def phase_infer(args, H=256, W=512):
+    cfg, model, with_conf = build('paper', not args.no_attention)
+    g = torch.Generator().manual_seed(0)
+    l, r = torch.rand(1, 3, H, W, generator=g), torch.rand(1, 3, H, W, generator=g)
+    model.eval()
+    flops = conv_flops(model, lambda: model(l, r))
+    base = rss_mb()
+    def run():
+        with torch.no_grad():
+            model(l, r)
+    t = timed(run, args.reps)
+    return {'preset': 'paper', 'size': f'1x3x{H}x{W}', 'S': cfg.max_disp, 'attention': cfg.attention,
+            'confnet': with_conf, 'infer_s': t, 'peak_rss_mb': peak_mb(), 'rss_before_mb': base,
+            'infer_gflop': flops / 1e9, 'gflops': flops / t / 1e9}
+
+
+def phase_tiny(args):
+    return phase_train(args, preset='tiny')
+
+
+PHASES = {'matmul': phase_matmul, 'train': phase_train, 'infer': phase_infer, 'tiny': phase_tiny}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    p.add_argument('--phases', default='matmul,train,infer,tiny')
+    p.add_argument('--reps', type=int, default=3)
+    p.add_argument('--threads', type=int, default=2)
+    p.add_argument('--no-attention', action='store_true')
+    p.add_argument('--child', default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    if args.child:
+        print(json.dumps(PHASES[args.child](args)))
+        return
+    out = {}
+    for ph in args.phases.split(','):
+        cmd = [sys.executable, __file__, '--child', ph, '--reps', str(args.reps), '--threads', str(args.threads)]
+        if args.no_attention: cmd.append('--no-attention')
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode: sys.exit(f"phase {ph} failed:\n{res.stderr}")
+        out[ph] = json.loads(res.stdout.strip().splitlines()[-1])
+    mm = out.get('matmul', {}).get('matmul_gflops')
+    print(f"torch {torch.__version__}, {args.threads} threads, attention={'off' if args.no_attention else 'on'}")
+    if mm: print(f"fp32 matmul 4096^2: {mm:.0f} GFLOP/s")
+    for ph in ('train', 'tiny'):
+        if ph in out:
+            o = out[ph]
+            frac = f", {o['gflops'] / mm:.0%} of matmul" if mm else ''
+            print(f"{o['preset']} training step {o['size']} S={o['S']} (confnet: {o['confnet']}): "
+                  f"{o['train_step_s']:.2f} s, peak RSS {o['peak_rss_mb']:.0f} MiB "
+                  f"({o['peak_rss_mb'] - o['rss_before_mb']:.0f} above model), "
+                  f"{o['train_gflop']:.0f} GFLOP -> {o['gflops']:.0f} GFLOP/s{frac}")
+    if 'infer' in out:
+        o = out['infer']
+        frac = f", {o['gflops'] / mm:.0%} of matmul" if mm else ''
+        print(f"paper inference {o['size']} S={o['S']} (eval, no_grad, confnet: {o['confnet']}): "
+              f"{o['infer_s']:.2f} s, peak RSS {o['peak_rss_mb']:.0f} MiB "
+              f"({o['peak_rss_mb'] - o['rss_before_mb']:.0f} above model), "
+              f"{o['infer_gflop']:.0f} GFLOP -> {o['gflops']:.0f} GFLOP/s{frac}")
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,181 @@
+"""bsdual.train: exact resume after a real SIGKILL, NaN stop, checkpoints, CLI errors (micro preset, CPU)."""
+import json, os, signal, subprocess, sys, time
+from pathlib import Path
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+MAIN = 'import sys; from bsdual.train import train_main; sys.exit(train_main(sys.argv[1:]))'
+# micro preset, a few epochs per stage: 8 pre-training + 8 warm-up + 16 semi steps, a checkpoint every 2
+RUN = ['--preset', 'micro', '--pretrain-epochs', '4', '--warmup-epochs', '4', '--semi-epochs', '4',
+       '--checkpoint-every', '2', '--no-progress']
+
+
+def _env():
+    env = dict(os.environ, OMP_NUM_THREADS='1', MKL_NUM_THREADS='1', PYTHONPATH=str(ROOT))
+    for k in ('RANK', 'WORLD_SIZE', 'LOCAL_RANK', 'MASTER_ADDR', 'MASTER_PORT'): env.pop(k, None)
+    return env
+
+
+def _cli(*args, check=True, timeout=120):
+    r = subprocess.run([sys.executable, '-c', MAIN, *args], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=timeout)
+    if check and r.returncode: raise AssertionError(f'exit {r.returncode}\n{r.stdout}\n{r.stderr}')
+    return r
+
+
+def _events(out, kind=None):
+    p = Path(out) / 'log.jsonl'
+    if not p.exists(): return []
+    recs = []
+    for line in p.read_text().splitlines():
+        try: recs.append(json.loads(line))
+        except json.JSONDecodeError: pass               # a line being written
+    return [r for r in recs if kind is None or r['event'] == kind]
+
+
+def _kill_after(out, n_checkpoints, args):
+    "Start a run, SIGKILL it as soon as its n-th checkpoint is logged; return the killed run's info."
+    p = subprocess.Popen([sys.executable, '-c', MAIN, *args], cwd=ROOT, env=_env(),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    t0 = time.time()
+    while len(_events(out, 'checkpoint')) < n_checkpoints:
+        if p.poll() is not None: raise AssertionError(f'run ended before checkpoint {n_checkpoints}: {p.stderr.read().decode()}')
+        if time.time() - t0 > 90: p.kill(); raise AssertionError('timeout waiting for a checkpoint')
+        time.sleep(0.005)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    return p.returncode
+
+
+@pytest.fixture(scope='module')
+def reference(tmp_path_factory):
+    "One uninterrupted micro run."
+    out = tmp_path_factory.mktemp('ref') / 'run'
+    _cli('--out', str(out), *RUN)
+    return out
+
+
+def _weights(out):
+    ck = torch.load(Path(out) / 'model.pt', map_location='cpu', weights_only=True)
+    return ck
+
+
+def test_reference_run_outputs(reference):
+    ck = _weights(reference)
+    assert ck['format'] == 'bsdual' and ck['kind'] == 'dual' and ck['config']['name'] == 'micro'
+    assert any(k.startswith('a.') for k in ck['model']) and any(k.startswith('b.') for k in ck['model'])
+    for name in ('last.pt', 'pretrain.pt', 'warmup.pt', 'semi.pt'):
+        c = torch.load(reference / 'checkpoints' / name, map_location='cpu', weights_only=True)   # weights_only loads
+        assert c['format'] == 'bsdual' and 'rng' in c and 'progress' in c
+    assert torch.load(reference / 'checkpoints' / 'pretrain.pt', weights_only=True)['kind'] == 'denet'
+    steps, epochs = _events(reference, 'step'), _events(reference, 'epoch')
+    assert [s['global_step'] for s in steps] == list(range(1, 33))             # 8 + 8 + 16 steps
+    assert {s['stage'] for s in steps} == {'pretrain', 'warmup', 'semi'}
+    assert all('self' in s and 'full' in s for s in steps if s['stage'] == 'semi')
+    assert all('val_epe' in e and 'val_bad3' in e for e in epochs)
+    semi = [e for e in epochs if e['stage'] in ('warmup', 'semi')]
+    assert semi and all('scu' in e and 'disagreement' in e and 0 < e['scu'] <= e['unl_n'] for e in semi)
+    lrs = [s['lr'] for s in steps if s['stage'] == 'semi']                      # halved every quarter of the stage
+    assert lrs == [1e-3] * 4 + [5e-4] * 4 + [2.5e-4] * 4 + [1.25e-4] * 4
+    assert _events(reference, 'done')
+
+
+@pytest.mark.parametrize('n_ck', [3, 11])   # killed in warm-up (mid-epoch) and in the semi stage
+def test_sigkill_resume_is_bit_identical(reference, tmp_path, n_ck):
+    out = tmp_path / 'run'
+    rc = _kill_after(out, n_ck, ['--out', str(out), *RUN])
+    assert rc == -signal.SIGKILL and not (out / 'model.pt').exists()
+    killed_at = torch.load(out / 'checkpoints' / 'last.pt', weights_only=True)['progress']['global_step']
+    assert 0 < killed_at < 32
+    r = _cli('--out', str(out), '--resume', '--no-progress')                    # settings come from the checkpoint
+    a, b = _weights(reference), _weights(out)
+    assert a['model'].keys() == b['model'].keys()
+    bad = [k for k in a['model'] if not torch.equal(a['model'][k], b['model'][k])]
+    assert not bad, f'tensors differ after resume: {bad[:5]}'
+    # the log of the resumed run is the uninterrupted run's, step for step
+    ra = [(s['global_step'], s['loss']) for s in _events(reference, 'step')]
+    rb = [(s['global_step'], s['loss']) for s in _events(out, 'step')]
+    assert ra == rb
+    assert len(_events(out, 'resume')) == 1
+
+
+def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
+    import bsdual.train as T
+    from bsdual.config import load_preset
+    calls = {'n': 0}
+    real = T.self_loss
+    def poisoned(*a, **kw):
+        calls['n'] += 1
+        l, t = real(*a, **kw)
+        return (l * float('nan'), {**t, 'self': float('nan')}) if calls['n'] >= 3 else (l, t)
+    monkeypatch.setattr(T, 'self_loss', poisoned)
+    cfg = load_preset('micro', checkpoint_every=2, semi_epochs=2)
+    with pytest.raises(T.NonFiniteLossError) as e:
+        T.train(cfg, tmp_path / 'run', progress=False)
+    msg = str(e.value)
+    print(msg)
+    assert "stage 'semi'" in msg and 'epoch 0' in msg and 'step 2' in msg and 'L_self' in msg and 'last.pt' in msg
+    ck = torch.load(tmp_path / 'run' / 'checkpoints' / 'last.pt', weights_only=True)
+    assert ck['progress']['stage'] == 'semi' and ck['progress']['global_step'] == 6           # 2 + 2 + 2 good steps
+    assert all(torch.isfinite(v).all() for v in ck['model'].values() if v.is_floating_point())
+    assert not (tmp_path / 'run' / 'model.pt').exists()
+    nan = _events(tmp_path / 'run', 'nan')
+    assert len(nan) == 1 and nan[0]['loss'] == 'L_self' and nan[0]['stage'] == 'semi'
+
+
+def test_single_branch_baseline(tmp_path):
+    import bsdual.train as T
+    from bsdual.config import load_preset
+    r = T.train(load_preset('micro'), tmp_path / 'one', stages='pretrain,warmup', single=True, progress=False)
+    ck = torch.load(r['model'], weights_only=True)
+    assert ck['kind'] == 'branch' and not any(k.startswith('b.') for k in ck['model'])
+    assert r['history'][-1]['stage'] == 'warmup' and 'scu' in r['history'][-1] and 'disagreement' not in r['history'][-1]
+    # --init: a pre-trained DEnet checkpoint starts the two branches without re-running pre-training
+    r2 = T.train(load_preset('micro'), tmp_path / 'two', stages='warmup', init=tmp_path / 'one/checkpoints/pretrain.pt', progress=False)
+    assert torch.load(r2['model'], weights_only=True)['kind'] == 'dual'
+
+
+# ---------------------------------------------------------------- CLI errors, all before any training
+@pytest.mark.parametrize('args, words', [
+    (['--data', 'nope'], ['--data', 'invalid choice', 'nope']),
+    (['--data', 'scared', '--root', '/no/such/folder'], ['/no/such/folder', 'does not exist']),
+    (['--data', 'kitti2012'], ['kitti2012', 'root']),
+    (['--learning-rate', '1'], ['unrecognized arguments', '--learning-rate']),
+    (['--max-disp', '50'], ['max_disp', 'multiple of 16']),
+    (['--lr', 'fast'], ["'lr'"]),
+    (['--preset', 'nope'], ['no preset [nope]']),
+    (['--stages', 'pretrain,fit'], ['--stages', 'fit']),
+    (['--single'], ['--single', 'semi']),
+    (['--resume'], ['--resume', 'nothing to resume']),
+    (['--init', '/no/such.pt', '--stages', 'warmup'], ['--init', '/no/such.pt']),
+    (['--device', 'cuda:7'], ['--device']),
+    (['--seeds', '3,3'], ['--seeds']),
+])
+def test_cli_errors(tmp_path, capsys, args, words):
+    from bsdual.train import train_main
+    out = tmp_path / 'run'
+    with pytest.raises(SystemExit) as e:
+        train_main(['--out', str(out), '--preset', 'micro', '--no-progress', *args] if '--preset' not in args
+                   else ['--out', str(out), '--no-progress', *args])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert all(w in err for w in words), err
+    assert not (out / 'log.jsonl').exists()                                     # nothing started
+
+
+def test_cli_refuses_to_overwrite_a_run(reference, capsys):
+    from bsdual.train import train_main
+    with pytest.raises(SystemExit):
+        train_main(['--out', str(reference), *RUN])
+    assert 'already holds a run' in capsys.readouterr().err
+
+
+def test_cli_help_documents_every_option():
+    from bsdual.config import Config
+    from dataclasses import fields
+    r = _cli('--help')
+    for opt in ('--data', '--root', '--unlabelled-root', '--resume', '--stages', '--device', '--single', '--init',
+                '--pretrain-data', '--pretrain-root', '--out', '--preset'):
+        assert opt in r.stdout, opt
+    for f in fields(Config):
+        if f.name != 'name': assert '--' + f.name.replace('_', '-') in r.stdout, f.name
