@@ -44,11 +44,14 @@ nbtest: dev
 pytest: dev
 	$(BIN)/python -m pytest -q tests
 
+## The site in _docs/: notebooks executed (IN_TEST=1, cached in _docs_exec/), processed by nbdev, then rendered by
+## Quarto (nbdev's nbdev_docs) when `quarto` is on PATH, else by the offline builder. See CONTRIBUTING.md.
 docs: dev
-	@if command -v quarto >/dev/null 2>&1; then $(BIN)/nbdev-docs; else $(BIN)/python tools/build_docs.py; fi
+	@if command -v quarto >/dev/null 2>&1; then $(BIN)/python tools/build_docs.py --quarto; else $(BIN)/python tools/build_docs.py; fi
 
+## Headless Chromium opens _docs/index.html, follows every sidebar link, screenshots a figure (_docs_shots/).
 docs-check: docs
-	$(BIN)/python -m pytest -q tests/test_docs_browser.py -rs
+	BSDUAL_DOCS_BUILT=1 $(BIN)/python -m pytest -q tests/test_docs_browser.py -rs
 
 lab: dev
 	$(BIN)/jupyter lab nbs

@@ -5,13 +5,14 @@ Usage: python benchmarks/bench_denet.py [--phases matmul,train,infer,tiny] [--re
 Each phase runs in a fresh subprocess, so its peak memory is its own. Memory is the process's peak
 resident set size, `resource.getrusage(RUSAGE_SELF).ru_maxrss` (the whole Python process: interpreter,
 torch libraries, model, activations); `above model` subtracts the RSS measured just before the first step
-(after imports, model construction and input creation). Times are the median of `--reps` steps after one
-warm-up step. Training step = forward through all 4 DEnet heads and (when `bsdual.confnet.Branch` exists)
+(after imports, model construction and input creation). Times are the best (minimum) of `--reps` steps after one
+warm-up step (the minimum, because other processes may share the CPU; the load average is printed). Training step = forward through all 4 DEnet heads and (when `bsdual.confnet.Branch` exists)
 the Confnet on each U-Net head, backward of a plain sum of every head output, Adam step.
+`CPU` is the process CPU time of that run (user + system, both threads; OpenMP spin-waits included).
 FLOPs are counted from the convolution shapes (forward hooks); a training step is counted as 3x the
 forward convolution FLOPs (forward, input gradient, weight gradient).
 """
-import argparse, json, resource, statistics, subprocess, sys, time
+import argparse, json, os, resource, statistics, subprocess, sys, time
 
 import torch
 
@@ -57,17 +58,20 @@ def build(preset, attention=True):
 
 
 def timed(fn, reps):
+    "Best (min) wall time of `reps` runs after one warm-up run: robust to other load on a shared machine."
     fn()                                                   # warm-up
     ts = []
     for _ in range(reps):
-        t0 = time.perf_counter(); fn(); ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        ts.append((time.perf_counter() - t0, time.process_time() - c0))
+    return min(ts)                                         # (wall s, process CPU s) of the fastest run
 
 
 def phase_matmul(args):
     n = 4096
     a, b = torch.randn(n, n), torch.randn(n, n)
-    t = timed(lambda: a @ b, 5)
+    t, _ = timed(lambda: a @ b, 5)
     return {'matmul_gflops': 2 * n ** 3 / t / 1e9}
 
 
@@ -86,9 +90,9 @@ def phase_train(args, preset='paper', H=256, W=256, B=1):
         loss = sum(v.float().mean() for h in heads for v in h.values())
         loss.backward()
         opt.step()
-    t = timed(step, args.reps)
+    t, cpu = timed(step, args.reps)
     return {'preset': preset, 'size': f'{B}x3x{H}x{W}', 'S': cfg.max_disp, 'attention': cfg.attention,
-            'confnet': with_conf, 'train_step_s': t, 'peak_rss_mb': peak_mb(), 'rss_before_mb': base,
+            'confnet': with_conf, 'train_step_s': t, 'cpu_s': cpu, 'load': os.getloadavg()[0], 'peak_rss_mb': peak_mb(), 'rss_before_mb': base,
             'train_gflop': 3 * flops / 1e9, 'gflops': 3 * flops / t / 1e9}
 
 
@@ -102,9 +106,9 @@ def phase_infer(args, H=256, W=512):
     def run():
         with torch.no_grad():
             model(l, r)
-    t = timed(run, args.reps)
+    t, cpu = timed(run, args.reps)
     return {'preset': 'paper', 'size': f'1x3x{H}x{W}', 'S': cfg.max_disp, 'attention': cfg.attention,
-            'confnet': with_conf, 'infer_s': t, 'peak_rss_mb': peak_mb(), 'rss_before_mb': base,
+            'confnet': with_conf, 'infer_s': t, 'cpu_s': cpu, 'load': os.getloadavg()[0], 'peak_rss_mb': peak_mb(), 'rss_before_mb': base,
             'infer_gflop': flops / 1e9, 'gflops': flops / t / 1e9}
 
 
@@ -135,21 +139,22 @@ def main(argv=None):
         if res.returncode: sys.exit(f"phase {ph} failed:\n{res.stderr}")
         out[ph] = json.loads(res.stdout.strip().splitlines()[-1])
     mm = out.get('matmul', {}).get('matmul_gflops')
-    print(f"torch {torch.__version__}, {args.threads} threads, attention={'off' if args.no_attention else 'on'}")
+    print(f"torch {torch.__version__}, {args.threads} threads, attention={'off' if args.no_attention else 'on'}, "
+          f"best of {args.reps} after 1 warm-up, load average at end {os.getloadavg()[0]:.1f}")
     if mm: print(f"fp32 matmul 4096^2: {mm:.0f} GFLOP/s")
     for ph in ('train', 'tiny'):
         if ph in out:
             o = out[ph]
             frac = f", {o['gflops'] / mm:.0%} of matmul" if mm else ''
             print(f"{o['preset']} training step {o['size']} S={o['S']} (confnet: {o['confnet']}): "
-                  f"{o['train_step_s']:.2f} s, peak RSS {o['peak_rss_mb']:.0f} MiB "
+                  f"{o['train_step_s']:.2f} s (CPU {o['cpu_s']:.2f} s, load {o['load']:.1f}), peak RSS {o['peak_rss_mb']:.0f} MiB "
                   f"({o['peak_rss_mb'] - o['rss_before_mb']:.0f} above model), "
                   f"{o['train_gflop']:.0f} GFLOP -> {o['gflops']:.0f} GFLOP/s{frac}")
     if 'infer' in out:
         o = out['infer']
         frac = f", {o['gflops'] / mm:.0%} of matmul" if mm else ''
         print(f"paper inference {o['size']} S={o['S']} (eval, no_grad, confnet: {o['confnet']}): "
-              f"{o['infer_s']:.2f} s, peak RSS {o['peak_rss_mb']:.0f} MiB "
+              f"{o['infer_s']:.2f} s (CPU {o['cpu_s']:.2f} s, load {o['load']:.1f}), peak RSS {o['peak_rss_mb']:.0f} MiB "
               f"({o['peak_rss_mb'] - o['rss_before_mb']:.0f} above model), "
               f"{o['infer_gflop']:.0f} GFLOP -> {o['gflops']:.0f} GFLOP/s{frac}")
 

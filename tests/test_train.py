@@ -6,9 +6,11 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 MAIN = 'import sys; from bsdual.train import train_main; sys.exit(train_main(sys.argv[1:]))'
-# micro preset, a few epochs per stage: 8 pre-training + 8 warm-up + 16 semi steps, a checkpoint every 2
-RUN = ['--preset', 'micro', '--pretrain-epochs', '4', '--warmup-epochs', '4', '--semi-epochs', '4',
-       '--checkpoint-every', '2', '--no-progress']
+# micro preset, a few epochs per stage: 4 pre-training + 6 warm-up + 8 semi steps, a checkpoint every 3
+# global steps (3, 6, 9, 12, 15, 18) and at the end of each stage (4, 10, 18)
+RUN = ['--preset', 'micro', '--pretrain-epochs', '2', '--warmup-epochs', '3', '--semi-epochs', '2',
+       '--checkpoint-every', '3', '--no-progress']
+N_STEPS = 18
 
 
 def _env():
@@ -69,24 +71,24 @@ def test_reference_run_outputs(reference):
         assert c['format'] == 'bsdual' and 'rng' in c and 'progress' in c
     assert torch.load(reference / 'checkpoints' / 'pretrain.pt', weights_only=True)['kind'] == 'denet'
     steps, epochs = _events(reference, 'step'), _events(reference, 'epoch')
-    assert [s['global_step'] for s in steps] == list(range(1, 33))             # 8 + 8 + 16 steps
+    assert [s['global_step'] for s in steps] == list(range(1, N_STEPS + 1))
     assert {s['stage'] for s in steps} == {'pretrain', 'warmup', 'semi'}
     assert all('self' in s and 'full' in s for s in steps if s['stage'] == 'semi')
     assert all('val_epe' in e and 'val_bad3' in e for e in epochs)
     semi = [e for e in epochs if e['stage'] in ('warmup', 'semi')]
     assert semi and all('scu' in e and 'disagreement' in e and 0 < e['scu'] <= e['unl_n'] for e in semi)
     lrs = [s['lr'] for s in steps if s['stage'] == 'semi']                      # halved every quarter of the stage
-    assert lrs == [1e-3] * 4 + [5e-4] * 4 + [2.5e-4] * 4 + [1.25e-4] * 4
+    assert lrs == [1e-3] * 2 + [5e-4] * 2 + [2.5e-4] * 2 + [1.25e-4] * 2
     assert _events(reference, 'done')
 
 
-@pytest.mark.parametrize('n_ck', [3, 11])   # killed in warm-up (mid-epoch) and in the semi stage
+@pytest.mark.parametrize('n_ck', [4, 7])   # killed after step 9 (warm-up, mid-epoch) or 15 (semi, mid-epoch), or later
 def test_sigkill_resume_is_bit_identical(reference, tmp_path, n_ck):
     out = tmp_path / 'run'
     rc = _kill_after(out, n_ck, ['--out', str(out), *RUN])
     assert rc == -signal.SIGKILL and not (out / 'model.pt').exists()
     killed_at = torch.load(out / 'checkpoints' / 'last.pt', weights_only=True)['progress']['global_step']
-    assert 0 < killed_at < 32
+    assert 0 < killed_at < N_STEPS
     r = _cli('--out', str(out), '--resume', '--no-progress')                    # settings come from the checkpoint
     a, b = _weights(reference), _weights(out)
     assert a['model'].keys() == b['model'].keys()

@@ -418,6 +418,7 @@ blockquote { margin: 1rem 0; padding: .3rem 1rem; border-left: 4px solid var(--b
 code { font-family: ui-monospace, SFMono-Regular, Menlo, Consolas, monospace; font-size: .88em; }
 :not(pre) > code { background: var(--code); padding: .1em .3em; border-radius: .2rem; }
 .cell { margin: 1rem 0; }
+.cell-markdown pre { background: var(--code); padding: .6rem .8rem; overflow-x: auto; }
 .cell-code .highlight, pre.cell-output { margin: 0; }
 .cell-code .highlight pre { background: var(--code); border-left: 3px solid var(--accent); padding: .6rem .8rem; overflow-x: auto; margin: 0; }
 pre.cell-output { padding: .5rem .8rem; overflow-x: auto; border-left: 3px solid var(--bd); white-space: pre-wrap; }
@@ -624,7 +625,7 @@ def _copy_assets(site: Path, nbs: Path):
             try: rel = tgt.relative_to(site.resolve())
             except ValueError: continue
             s = nbs / rel
-            if s.is_file():
+            if s.is_file() and s.suffix not in ('.ipynb', '.py', '.yml'):
                 tgt.parent.mkdir(parents=True, exist_ok=True); shutil.copy2(s, tgt)
 
 
@@ -636,8 +637,12 @@ def _pygments_css():
 # ----------------------------------------------------------------------------- quarto path
 def build_quarto(cfg):
     "nbdev's own `nbdev_docs` on the executed copies: Quarto renders pages with their outputs."
-    from nbdev.quarto import nbdev_docs
-    nbdev_docs.__wrapped__(path=str(Path(cfg.config_path) / EXEC_DIR))
+    from nbdev.quarto import nbdev_docs, refresh_quarto_yml
+    root = Path(cfg.config_path)
+    os.chdir(root)
+    refresh_quarto_yml()  # nbs/nbdev.yml; nbdev_docs needs it beside the notebooks it is given
+    shutil.copy2(Path(cfg.nbs_path) / 'nbdev.yml', root / EXEC_DIR / 'nbdev.yml')
+    nbdev_docs.__wrapped__(path=str(root / EXEC_DIR))
 
 
 # ----------------------------------------------------------------------------- main
@@ -668,7 +673,7 @@ def main(argv=None):
     t1 = time.time()
     if a.quarto:
         build_quarto(cfg)
-        summary = {'pages': [], 'figures': None}
+        summary = {'pages': list((Path(cfg.doc_path)).rglob('*.html')), 'figures': 'quarto'}
     else:
         summary = build_site(cfg, out, status)
     failed = [k for k, v in status.items() if not v['ok']]
@@ -679,7 +684,7 @@ def main(argv=None):
     for k in failed:
         print(f'build_docs: FAILED {k}: {status[k]["message"]}', file=sys.stderr)
     if failed and not a.keep_going:
-        print(f'build_docs: {len(failed)} notebook(s) failed; their pages have no outputs '
+        print(f'build_docs: {len(failed)} notebook(s) failed; their pages carry a warning banner '
               f'(logs in {EXEC_DIR}/.logs/)', file=sys.stderr)
         return 1
     return 0
