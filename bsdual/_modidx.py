@@ -387,6 +387,7 @@ d = { 'settings': {'branch': 'main', 'doc_baseurl': '/', 'doc_host': '', 'git_ur
                               'bsdual.train.make_data': ('training.html#make_data', 'bsdual/train.py'),
                               'bsdual.train.parse_stages': ('training.html#parse_stages', 'bsdual/train.py'),
                               'bsdual.train.per_sample': ('training.html#per_sample', 'bsdual/train.py'),
+                              'bsdual.train.plot_training': ('training.html#plot_training', 'bsdual/train.py'),
                               'bsdual.train.pretrain_loss': ('training.html#pretrain_loss', 'bsdual/train.py'),
                               'bsdual.train.read_log': ('training.html#read_log', 'bsdual/train.py'),
                               'bsdual.train.resolve_device': ('training.html#resolve_device', 'bsdual/train.py'),

@@ -147,7 +147,7 @@ def test_single_branch_baseline(tmp_path):
     (['--lr', 'fast'], ["'lr'"]),
     (['--preset', 'nope'], ['no preset [nope]']),
     (['--stages', 'pretrain,fit'], ['--stages', 'fit']),
-    (['--single'], ['--single', 'semi']),
+    (['--single', '--stages', 'warmup,semi'], ['--single', 'semi']),
     (['--resume'], ['--resume', 'nothing to resume']),
     (['--init', '/no/such.pt', '--stages', 'warmup'], ['--init', '/no/such.pt']),
     (['--device', 'cuda:7'], ['--device']),
