@@ -1,4 +1,4 @@
-"""Benchmark of bsdual.data: synthetic pair generation, augmentation and batching.
+"""Benchmark of bsdual.data: synthetic pair generation (SyntheticStereo, FlyingShapes), augmentation and batching.
 
 Run: `python benchmarks/bench_data.py [--n 100]` (set OMP_NUM_THREADS=1 for the single-thread figure).
 Prints wall-clock and process CPU seconds; the target is 100 pairs at 128x256 in < 5 s on 2 cores.
@@ -9,7 +9,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from bsdual.config import load_preset
-from bsdual.data import AugmentedDataset, SyntheticStereo, collate
+from bsdual.data import AugmentedDataset, FlyingShapes, SyntheticStereo, collate
 
 
 def timed(fn):
@@ -37,9 +37,13 @@ def main(argv=None):
         ds = SyntheticStereo(n, H, W, S, seed=0, instrument=inst)
         wall, cpu = timed(lambda: gen(ds, n))
         rows.append((f'SyntheticStereo {H}x{W} S={S} instrument={inst}', n, wall, cpu))
+    for (H, W, S) in [(128, 256, 64), (96, 160, 48)]:                  # the SceneFlow stand-in (split 'pretrain')
+        ds = FlyingShapes(n, H, W, S, seed=0)
+        wall, cpu = timed(lambda: gen(ds, n))
+        rows.append((f'FlyingShapes {H}x{W} S={S}', n, wall, cpu))
     ds = SyntheticStereo(n, 128, 256, 64, seed=0)
     wall, cpu = timed(lambda: [b for b in DataLoader(ds, batch_size=4, num_workers=2, collate_fn=collate)])
-    rows.append(('  same 128x256, DataLoader 2 workers, batch 4', n, wall, cpu))
+    rows.append(('SyntheticStereo 128x256, DataLoader 2 workers, batch 4', n, wall, cpu))
     for preset in ('tiny', 'paper'):
         cfg = load_preset(preset)
         base = SyntheticStereo(n, cfg.synth_h, cfg.synth_w, cfg.max_disp, seed=0)

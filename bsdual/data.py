@@ -253,33 +253,34 @@ def _layer(D, col, spec_l, spec_r, W, mask=None):
     node = lambda a: a[..., :W * _SS:_SS]
     return dict(D=D, L=np.concatenate([node(col + spec_l), node(spec_l)[None]]), R=np.concatenate([col + spec_r, spec_r[None]]), mask=mask)
 
-def _top(z, masks):
-    "Index of the visible layer per pixel: the largest z among the layers whose mask holds (the first on ties)."
-    if len(z) == 1: return np.zeros(z[0].shape, np.int64)
-    return np.argmax(np.stack([zj if m is None else np.where(m, zj, -np.inf) for zj, m in zip(z, masks)]), 0)
-
 def _compose_layers(layers, W):
-    "Both views of a layer stack (dicts D, L, R, mask; layer 0 unmasked): fL, fR [C,H,W], disp, valid, disp_r, valid_r [H,W]."
-    H = layers[0]['D'].shape[0]
+    "Both views of a layer stack (dicts D, L, R, mask, optional rows=(y0, y1); layer 0 unmasked): fL, fR [C,H,W], disp, valid, disp_r, valid_r [H,W]."
+    H, n = layers[0]['D'].shape[0], len(layers)
     xl = np.broadcast_to(np.arange(W, dtype=np.float64), (H, W))
     yy = np.broadcast_to(np.arange(H, dtype=np.float64)[:, None], (H, W))
-    msk = lambda l, u: None if l['mask'] is None else l['mask'](u, yy)
-    d_l = [l['D'][:, :W * _SS:_SS].astype(np.float64) for l in layers]    # left view: the nodes u = x
-    u_r = [_invert(l['D'], xl) for l in layers]                            # right pixel -> surface u of each layer
-    d_r = [u - xl for u in u_r]
-    k_l = _top(d_l, [msk(l, xl) for l in layers])                        # z-test: larger disparity is closer
-    k_r = _top(d_r, [msk(l, u) for l, u in zip(layers, u_r)])
-    fL, fR, disp, disp_r = layers[0]['L'], _lerp(layers[0]['R'], u_r[0]), d_l[0], d_r[0]
-    for j, l in enumerate(layers[1:], 1):
-        a, b = k_l == j, k_r == j
-        fL, fR = np.where(a, l['L'], fL), np.where(b, _lerp(l['R'], u_r[j]), fR)
-        disp, disp_r = np.where(a, d_l[j], disp), np.where(b, d_r[j], disp_r)
-    xr, ul = xl - disp, xl + disp_r                                        # where each view's match lands in the other
-    valid, valid_r = xr >= 0, ul <= W - 1                                  # inside the other image
-    if len(layers) > 1:                                                    # ... and the other view shows the same layer there
-        u_x = [_invert(l['D'], xr) for l in layers]
-        valid = valid & (_top(u_x, [msk(l, u) for l, u in zip(layers, u_x)]) == k_l)
-        valid_r = valid_r & (_top([_lerp(l['D'], ul) for l in layers], [msk(l, ul) for l in layers]) == k_r)
+    rows = [slice(*l.get('rows', (0, H))) for l in layers]            # a masked layer is only computed on its rows
+    def top(z, us):
+        "Visible layer per pixel: the largest z[j] (on rows[j]) among the layers whose mask holds at us[j] (first on ties)."
+        if n == 1: return np.zeros((H, W), np.int64)
+        zz = np.full((n, H, W), -np.inf)
+        for j, (l, r) in enumerate(zip(layers, rows)):
+            zz[j, r] = z[j] if l['mask'] is None else np.where(l['mask'](us[j], yy[r]), z[j], -np.inf)
+        return np.argmax(zz, 0)
+    d_l = [l['D'][r, :W * _SS:_SS].astype(np.float64) for l, r in zip(layers, rows)]   # left view: the nodes u = x
+    u_r = [_invert(l['D'][r], xl[r]) for l, r in zip(layers, rows)]                     # right pixel -> surface u
+    d_r = [u - xl[r] for u, r in zip(u_r, rows)]
+    k_l, k_r = top(d_l, [xl[r] for r in rows]), top(d_r, u_r)         # z-test: larger disparity is closer
+    fL, fR, disp, disp_r = layers[0]['L'].copy(), _lerp(layers[0]['R'], u_r[0]), d_l[0], d_r[0]
+    for j, (l, r) in enumerate(zip(layers[1:], rows[1:]), 1):
+        a, b = k_l[r] == j, k_r[r] == j
+        fL[:, r], fR[:, r] = np.where(a, l['L'][:, r], fL[:, r]), np.where(b, _lerp(l['R'][:, r], u_r[j]), fR[:, r])
+        disp[r], disp_r[r] = np.where(a, d_l[j], disp[r]), np.where(b, d_r[j], disp_r[r])
+    xr, ul = xl - disp, xl + disp_r                                    # where each view's match lands in the other
+    valid, valid_r = xr >= 0, ul <= W - 1                              # inside the other image
+    if n > 1:                                                          # ... and the other view shows the same layer there
+        u_x = [_invert(l['D'][r], xr[r]) for l, r in zip(layers, rows)]
+        valid = valid & (top(u_x, u_x) == k_l)
+        valid_r = valid_r & (top([_lerp(l['D'][r], ul[r]) for l, r in zip(layers, rows)], [ul[r] for r in rows]) == k_r)
     return fL, fR, disp, valid, disp_r, valid_r
 
 def _t(a, dt=torch.float32) -> torch.Tensor:
@@ -317,26 +318,26 @@ def _plane(rng, lo, hi, uc, yc, L, H, slanted):
     return d0, s * math.cos(a), s * math.sin(a)
 
 def _shape(rng, W, H):
-    "A random shape: (centre u, centre y, mask(u, y) -> bool): an ellipse, a convex polygon or a star blob."
-    uc, yc, r = rng.uniform(-0.1, 1.1) * W, rng.uniform(-0.1, 1.1) * H, rng.uniform(0.05, 0.25) * math.sqrt(W * H)
+    "A random shape: (centre u, centre y, radius of a bounding circle, mask(u, y) -> bool): ellipse, convex polygon or star blob."
+    uc, yc, r = rng.uniform(-0.05, 1.05) * W, rng.uniform(-0.05, 1.05) * H, rng.uniform(0.06, 0.3) * math.sqrt(W * H)
     th, e = rng.uniform(0, math.pi), rng.uniform(0.4, 1.0)
     c, s, kind = math.cos(th), math.sin(th), rng.integers(3)
     loc = lambda u, y: ((u - uc) * c + (y - yc) * s, (-(u - uc) * s + (y - yc) * c) / e)   # shape frame, unit aspect
-    if kind == 0: return uc, yc, lambda u, y: np.hypot(*loc(u, y)) < r
+    if kind == 0: return uc, yc, r, lambda u, y: np.hypot(*loc(u, y)) < r
     if kind == 1:                                                   # convex: vertices on a circle, in angular order
         k = int(rng.integers(3, 8))
         ang = rng.uniform(0, 2 * math.pi) + 2 * math.pi * (np.arange(k) + rng.uniform(-0.3, 0.3, k)) / k
         P = r * np.stack([np.cos(ang), np.sin(ang)], 1)             # [k, 2], counter-clockwise
-        E = np.roll(P, -1, 0) - P
+        E = np.concatenate([P[1:], P[:1]]) - P                     # edge vectors
         def poly(u, y):
             p, q = loc(u, y)
             return np.all([E[j, 0] * (q - P[j, 1]) - E[j, 1] * (p - P[j, 0]) > 0 for j in range(k)], 0)
-        return uc, yc, poly
+        return uc, yc, r, poly
     amp, ph = rng.uniform(0, 0.15, 3), rng.uniform(0, 2 * math.pi, 3)
     def star(u, y):
         p, q = loc(u, y); t = np.arctan2(q, p)
         return np.hypot(p, q) < r * (1 + sum(amp[j] * np.cos((j + 2) * t + ph[j]) for j in range(3)))
-    return uc, yc, star
+    return uc, yc, 1.45 * r, star
 
 def _blobs(rng, H, N, sigma):
     "Fine random blobs (unit std, about 2 sigma px wide) on the [H, N] surface grid."
@@ -360,7 +361,7 @@ def _colourful(rng, U, Y, W):
 class FlyingShapes(Dataset):
     "SceneFlow-like out-of-domain stereo pairs (textured shapes on planes over a plane) with exact GT, per (seed, index)."
     def __init__(self, n: int, height: int, width: int, max_disp: float, seed: int = 0, labelled: bool = True,
-                 shapes=(3, 9), slant: float = 0.5, noise: float = 0.0, baseline: float = 1.0, focal: float | None = None,
+                 shapes=(4, 10), slant: float = 0.5, noise: float = 0.0, baseline: float = 1.0, focal: float | None = None,
                  disp_range=(0.02, 0.97)):
         _check_dims('FlyingShapes', n, height, width, max_disp, seed)
         r0, r1 = disp_range
@@ -390,10 +391,16 @@ class FlyingShapes(Dataset):
         plane = lambda d0, b, c, uc, yc: (d0 + b * (U - uc) + c * (Y - yc)).astype(np.float32)
         layers = [dict(D=plane(*_plane(rng, lo, mid, W / 2, H / 2, L, H, rng.random() < 0.7), W / 2, H / 2), mask=None)]
         for _ in range(int(rng.integers(self.shapes[0], self.shapes[1] + 1))):
-            uc, yc, mask = _shape(rng, W, H)
-            layers.append(dict(D=plane(*_plane(rng, mid, hi, uc, yc, L, H, rng.random() < self.slant), uc, yc), mask=mask))
-        for l in layers:
-            tex = _colourful(rng, U, Y, W)
+            uc, yc, ext, mask = _shape(rng, W, H)
+            y0, y1 = max(0, math.floor(yc - ext)), min(H, math.ceil(yc + ext) + 1)          # its bounding box on the grid
+            c0, c1 = max(0, math.floor((uc - ext) * _SS)), min(N, math.ceil((uc + ext) * _SS) + 2)
+            if y1 - y0 < 1 or c1 - c0 < 2: continue                                       # off the grid
+            D = plane(*_plane(rng, mid, hi, uc, yc, L, H, rng.random() < self.slant), uc, yc)
+            layers.append(dict(D=D, mask=mask, rows=(y0, y1), box=(y0, y1, c0, c1)))
+        for l in layers:                                            # textures only where the layer can be seen
+            y0, y1, c0, c1 = l.get('box', (0, H, 0, N))
+            tex = np.zeros((3, H, N), np.float32)
+            tex[:, y0:y1, c0:c1] = _colourful(rng, U[y0:y1, c0:c1], Y[y0:y1, c0:c1], W)
             l['L'], l['R'] = tex[:, :, :W * _SS:_SS], tex
         fL, fR, disp, valid, disp_r, valid_r = _compose_layers(layers, W)
         s = dict(left=_t(_sensor(rng, fL, self.noise)), right=_t(_sensor(rng, fR, self.noise)))

@@ -858,16 +858,17 @@ def example_sceneflow(root, height: int = 36, width: int = 64, seed: int = 0) ->
 _SYNTH_SEED = {'train': 0, 'val': 1, 'test': 2, 'pretrain': 3}
 
 def synthetic_dataset(split: str = 'train', labelled: bool = True, cfg=None, n=None, height=None, width=None, seed=None, **kw):
-    "`bsdual.data.SyntheticStereo` sized by `cfg.synth_*`, one seed per split (and stream)."
-    from bsdual.data import SyntheticStereo
+    "`bsdual.data.SyntheticStereo` (`FlyingShapes` for 'pretrain', the SceneFlow stand-in) sized by `cfg.synth_*`, one seed per split (and stream)."
+    from bsdual.data import SyntheticStereo, FlyingShapes
     if cfg is None:
         from bsdual.config import load_preset
         cfg = load_preset('tiny')
     if split not in _SYNTH_SEED: raise DatasetError(f"synthetic: unknown split {split!r} ({', '.join(_SYNTH_SEED)})")
     counts = {'train': cfg.synth_labelled if labelled else cfg.synth_unlabelled, 'val': cfg.synth_val, 'test': cfg.synth_test, 'pretrain': cfg.synth_pretrain}
     seed = (cfg.seed if seed is None else seed) * 1000 + 100 * _SYNTH_SEED[split] + (0 if labelled else 50)
-    return SyntheticStereo(counts[split] if n is None else n, height or cfg.synth_h, width or cfg.synth_w, cfg.max_disp,
-                           seed=seed, labelled=labelled, **kw)
+    gen = FlyingShapes if split == 'pretrain' else SyntheticStereo
+    return gen(counts[split] if n is None else n, height or cfg.synth_h, width or cfg.synth_w, cfg.max_disp,
+               seed=seed, labelled=labelled, **kw)
 
 DATASETS = {'synthetic': None, 'scared': SCARED, 'servct': SERVCT, 'kitti2012': KITTI2012, 'eth3d': ETH3D,
             'sceneflow': SceneFlow, 'middlebury': Middlebury}

@@ -6,8 +6,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from bsdual.config import load_preset
-from bsdual.data import (Augment, AugmentedDataset, DataError, SyntheticStereo, collate, hflip_stereo, item_seed,
-                         pad_to_multiple, reflective_mask, sanitize_disp, unpad, warp_right_to_left)
+from bsdual.data import (Augment, AugmentedDataset, DataError, FlyingShapes, SyntheticStereo, collate, hflip_stereo,
+                         item_seed, pad_to_multiple, reflective_mask, sanitize_disp, unpad, warp_right_to_left)
 
 GT = {'disp', 'valid', 'disp_right', 'valid_right'}
 MAPS = ('left', 'right', 'disp', 'valid', 'disp_right', 'valid_right', 'specular', 'specular_right')
@@ -270,3 +270,85 @@ def test_pad_unpad_and_collate():
     b = collate(ss)
     assert b['left'].shape == (2, 3, 32, 64) and b['f'].dtype == torch.float32 and b['f'].shape == (2,)
     assert b['Q'].shape == (2, 4, 4) and b['name'] == [s['name'] for s in ss]
+
+
+# ---------------------------------------------------------------- FlyingShapes (the SceneFlow stand-in)
+def photo_mae(left, right, disp, valid):
+    "Mean |left - right warped by disp| over valid pixels."
+    return float((warp_right_to_left(right, disp)[0] - left).abs().mean(0)[valid].mean())
+
+
+def test_flyingshapes_contract_labelled_and_unlabelled():
+    s = FlyingShapes(3, 64, 128, 32, seed=2)[1]
+    assert set(s) == {'left', 'right', 'f', 'baseline', 'doffs', 'Q', 'name'} | GT
+    assert s['left'].shape == s['right'].shape == (3, 64, 128) and s['left'].dtype == s['disp'].dtype == torch.float32
+    assert 0 <= s['left'].min() and s['right'].max() <= 1 and s['Q'].dtype == torch.float64 and s['Q'].shape == (4, 4)
+    assert s['valid'].dtype == s['valid_right'].dtype == torch.bool and all(s[k].shape == (64, 128) for k in GT)
+    assert all(isinstance(s[k], float) for k in ('f', 'baseline', 'doffs')) and s['name'].startswith('flyingshapes')
+    u = FlyingShapes(3, 64, 128, 32, seed=2, labelled=False)[1]
+    assert set(u) == set(s) - GT and torch.equal(u['left'], s['left']) and torch.equal(u['right'], s['right'])
+
+
+def test_flyingshapes_deterministic_per_seed_and_index():
+    a, b = FlyingShapes(5, 48, 96, 24, seed=4), FlyingShapes(50, 48, 96, 24, seed=4)
+    for k in ('left', 'right') + tuple(GT): assert torch.equal(a[3][k], b[3][k])
+    assert torch.equal(a[-1]['left'], a[4]['left']) and not torch.equal(a[3]['left'], a[2]['left'])
+    assert not torch.equal(a[3]['left'], FlyingShapes(5, 48, 96, 24, seed=5)[3]['left'])
+
+
+def test_flyingshapes_range_and_occlusions():
+    S = 48
+    ds = FlyingShapes(8, 96, 160, S, seed=0)
+    for i in range(8):
+        s = ds[i]
+        for d, v in (('disp', 'valid'), ('disp_right', 'valid_right')):
+            assert (s[d][~s[v]] == 0).all() and (s[d][s[v]] > 0).all() and (s[d] < S).all()
+        x = torch.arange(160).float()
+        inside = (x - s['disp']) >= 0
+        assert (inside & ~s['valid']).any(), i                        # occluded pixels: match inside but invalid
+    d = torch.cat([ds[i]['disp'][ds[i]['valid']] for i in range(8)])
+    assert d.min() >= 0.02 * S - 1e-3 and d.max() <= 0.97 * S + 1e-3 and d.min() < 0.3 * S and d.max() > 0.6 * S
+
+
+@pytest.mark.parametrize('noise', [0.0, 0.01])
+def test_flyingshapes_warp_with_gt_reproduces_both_views(noise):
+    "Left view from the right one through the GT (and the right one from the left through the right GT, mirrored)."
+    ds = FlyingShapes(4, 96, 192, 64, seed=8, noise=noise)
+    for i in range(4):
+        s = ds[i]
+        e = photo_mae(s['left'], s['right'], s['disp'], s['valid'])
+        off = [photo_mae(s['left'], s['right'], s['disp'] + o, s['valid']) for o in (-1, 1)]
+        fl = {k: s[k].flip(-1) for k in ('left', 'right', 'disp_right', 'valid_right')}
+        er = photo_mae(fl['right'], fl['left'], fl['disp_right'], fl['valid_right'])
+        assert e < 0.02 + 1.13 * noise and er < 0.02 + 1.13 * noise, (i, e, er)
+        assert e < min(off) / 3 and er < min(off) / 3, (i, e, er, off)
+
+
+def test_flyingshapes_right_gt_consistent_with_left():
+    ds = FlyingShapes(3, 96, 160, 48, seed=3)
+    for i in range(3):
+        s = ds[i]
+        dr, _ = warp_right_to_left(s['disp_right'][None], s['disp'])
+        vr, _ = warp_right_to_left(s['valid_right'][None].float(), s['disp'])
+        err = (dr[0] - s['disp'])[s['valid'] & (vr[0] == 1)].abs()
+        assert err.quantile(0.95) < 0.05 and (err > 0.5).float().mean() < 0.02
+
+
+def test_flyingshapes_augment_flips_and_keeps_geometry(cfg):
+    ad = AugmentedDataset(FlyingShapes(4, cfg.synth_h, cfg.synth_w, cfg.max_disp, seed=1), cfg, seed=0)
+    flips = 0
+    for e in range(3):
+        ad.set_epoch(e)
+        for i in range(4):
+            x = ad[i]; flips += x['flipped']
+            assert photo_mae(x['left'], x['right'], x['disp'], x['valid']) < photo_mae(x['left'], x['right'], 0 * x['disp'], x['valid']) / 3
+    assert 0 < flips < 12
+
+
+def test_flyingshapes_bad_input():
+    for kw in (dict(n=-1), dict(width=4), dict(max_disp=1), dict(seed=-2), dict(disp_range=(0.5, 0.5)),
+               dict(shapes=(5, 2)), dict(slant=1.5), dict(noise=0.7)):
+        with pytest.raises(DataError, match=f'FlyingShapes.*{next(iter(kw))}'):
+            FlyingShapes(**(dict(n=2, height=32, width=64, max_disp=16) | kw))
+    with pytest.raises(IndexError, match='out of range'):
+        FlyingShapes(2, 32, 64, 16)[-3]

@@ -14,9 +14,9 @@ before=$(snap)
 "$BIN/python" tools/make_readme.py >/dev/null
 if [ "$before" != "$(snap)" ]; then
   echo "DRIFT: nbdev-export / nbdev-clean changed these files (notebooks and bsdual/ disagree, or a notebook is not clean):" >&2
-  diff -rq "$tmp/bsdual" bsdual | grep -v __pycache__ >&2 || true
+  diff -rq --no-dereference "$tmp/bsdual" bsdual | grep -v __pycache__ >&2 || true
   cmp -s "$tmp/README.md" README.md || echo "README.md differs from what nbs/index.ipynb generates" >&2
-  diff -rq "$tmp/nbs" nbs | grep -v -e __pycache__ -e .ipynb_checkpoints >&2 || true
+  diff -rq --no-dereference "$tmp/nbs" nbs | grep -v -e __pycache__ -e .ipynb_checkpoints >&2 || true
   exit 1
 fi
 echo "drift check: notebooks and bsdual/ agree, notebooks are clean"
