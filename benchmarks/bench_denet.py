@@ -1,13 +1,19 @@
 """DEnet benchmark on 2 CPU threads: paper-preset training step and inference, and the tiny training step.
 
 Usage: python benchmarks/bench_denet.py [--phases matmul,train,infer,tiny] [--reps 3] [--no-attention]
+                                        [--loss mean|sum] [--mmap-threshold BYTES]
 
 Each phase runs in a fresh subprocess, so its peak memory is its own. Memory is the process's peak
 resident set size, `resource.getrusage(RUSAGE_SELF).ru_maxrss` (the whole Python process: interpreter,
 torch libraries, model, activations); `above model` subtracts the RSS measured just before the first step
 (after imports, model construction and input creation). Times are the best (minimum) of `--reps` steps after one
 warm-up step (the minimum, because other processes may share the CPU; the load average is printed). Training step = forward through all 4 DEnet heads and (when `bsdual.confnet.Branch` exists)
-the Confnet on each U-Net head, backward of a plain sum of every head output, Adam step.
+the Confnet on each U-Net head, backward of the sum of the means of every head output (`--loss mean`,
+the default; each mean's backward materialises a full-size gradient, 8 x 48 MiB at the paper size) or of
+their plain sums (`--loss sum`: stride-0 gradients, so the figure is the network's own memory), Adam step.
+`--mmap-threshold N` runs the phases with glibc's MALLOC_MMAP_THRESHOLD_=N (blocks >= N bytes are
+mmapped and returned to the OS when freed; without it glibc raises the threshold dynamically up to
+32 MiB and freed 25 MiB volumes stay in the heap, fragmenting it: peak RSS > peak live memory).
 `CPU` is the process CPU time of that run (user + system, both threads; OpenMP spin-waits included).
 FLOPs are counted from the convolution shapes (forward hooks); a training step is counted as 3x the
 forward convolution FLOPs (forward, input gradient, weight gradient).
@@ -87,7 +93,8 @@ def phase_train(args, preset='paper', H=256, W=256, B=1):
     def step():
         opt.zero_grad(set_to_none=True)
         heads = model(l, r)
-        loss = sum(v.float().mean() for h in heads for v in h.values())
+        red = (lambda v: v.float().sum()) if args.loss == 'sum' else (lambda v: v.float().mean())
+        loss = sum(red(v) for h in heads for v in h.values())
         loss.backward()
         opt.step()
     t, cpu = timed(step, args.reps)
@@ -125,6 +132,8 @@ def main(argv=None):
     p.add_argument('--reps', type=int, default=3)
     p.add_argument('--threads', type=int, default=2)
     p.add_argument('--no-attention', action='store_true')
+    p.add_argument('--loss', choices=('mean', 'sum'), default='mean')
+    p.add_argument('--mmap-threshold', type=int, default=0)
     p.add_argument('--child', default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -133,14 +142,17 @@ def main(argv=None):
         return
     out = {}
     for ph in args.phases.split(','):
-        cmd = [sys.executable, __file__, '--child', ph, '--reps', str(args.reps), '--threads', str(args.threads)]
+        cmd = [sys.executable, __file__, '--child', ph, '--reps', str(args.reps), '--threads', str(args.threads),
+               '--loss', args.loss]
         if args.no_attention: cmd.append('--no-attention')
-        res = subprocess.run(cmd, capture_output=True, text=True)
+        env = dict(os.environ, **({'MALLOC_MMAP_THRESHOLD_': str(args.mmap_threshold)} if args.mmap_threshold else {}))
+        res = subprocess.run(cmd, capture_output=True, text=True, env=env)
         if res.returncode: sys.exit(f"phase {ph} failed:\n{res.stderr}")
         out[ph] = json.loads(res.stdout.strip().splitlines()[-1])
     mm = out.get('matmul', {}).get('matmul_gflops')
     print(f"torch {torch.__version__}, {args.threads} threads, attention={'off' if args.no_attention else 'on'}, "
-          f"best of {args.reps} after 1 warm-up, load average at end {os.getloadavg()[0]:.1f}")
+          f"best of {args.reps} after 1 warm-up, loss={args.loss}, "
+          f"MALLOC_MMAP_THRESHOLD_={args.mmap_threshold or 'glibc default'}, load average at end {os.getloadavg()[0]:.1f}")
     if mm: print(f"fp32 matmul 4096^2: {mm:.0f} GFLOP/s")
     for ph in ('train', 'tiny'):
         if ph in out:

@@ -81,7 +81,7 @@ class Config:
     # bookkeeping
     seed: int = _f(0, 'global random seed')
     checkpoint_every: int = _f(500, 'write a checkpoint every N optimiser steps')
-    val_every: int = _f(1, 'validate every N epochs')
+    val_every: int = _f(0, 'validate (and log SCU) every N epochs; 0: about 10 times per stage, and always at its end')
     num_workers: int = _f(2, 'DataLoader worker processes')
     amp: bool = _f(False, 'mixed precision on CUDA')
 
@@ -148,11 +148,11 @@ def _check(ok, key, msg, source):
 def validate(c: Config, source: str = 'override') -> Config:
     "Check the constraints the model and the schedule rely on; return `c`."
     for k in ('max_disp', 'crop_h', 'crop_w'): _check(getattr(c, k) > 0 and getattr(c, k) % 16 == 0, k, f'{getattr(c, k)} must be a positive multiple of 16', source)
-    for k in ('batch_size', 'concat_channels', 'groups', 'channels_3d', 'n_unets', 'attention_reduction', 'lr_halvings_per_stage', 'unlabelled_per_labelled', 'checkpoint_every', 'val_every'):
+    for k in ('batch_size', 'concat_channels', 'groups', 'channels_3d', 'n_unets', 'attention_reduction', 'lr_halvings_per_stage', 'unlabelled_per_labelled', 'checkpoint_every'):
         _check(getattr(c, k) >= 1, k, f'{getattr(c, k)} must be >= 1', source)
     _check(c.synth_h >= c.crop_h and c.synth_w >= c.crop_w, 'synth_h', f'synthetic size {c.synth_h}x{c.synth_w} must be >= the crop {c.crop_h}x{c.crop_w}', source)
     for k in ('synth_labelled', 'synth_unlabelled', 'synth_val', 'synth_test', 'synth_pretrain'): _check(getattr(c, k) >= 1, k, 'must be >= 1', source)
-    for k in ('pretrain_epochs', 'warmup_epochs', 'semi_epochs', 'num_workers', 'confnet_channels', 'seed'):
+    for k in ('pretrain_epochs', 'warmup_epochs', 'semi_epochs', 'num_workers', 'confnet_channels', 'seed', 'val_every'):
         _check(getattr(c, k) >= 0, k, f'{getattr(c, k)} must be >= 0', source)
     _check(len(c.stage_channels) == 4 and min(c.stage_channels) > 0, 'stage_channels', 'four positive widths', source)
     _check(len(c.stage_blocks) == 4 and min(c.stage_blocks) > 0, 'stage_blocks', 'four positive counts', source)

@@ -15,10 +15,10 @@ from .baselines import baseline
 from .predict import Predictor, evaluate
 
 # %% auto #0
-__all__ = ['VARIANTS', 'SINGLE', 'TABLES', 'DEMO_TABLE', 'KEYS', 'variants_for', 'train_base', 'train_variant', 'predictor',
-           'unlabelled_stats', 'benchmark', 'score', 'run_experiments', 'table_markdown', 'results_markdown',
-           'error_figure', 'confidence_figure', 'curves_figure', 'reconstruction_figure', 'write_report', 'demo',
-           'demo_parser', 'demo_main']
+__all__ = ['VARIANTS', 'SINGLE', 'ALIAS', 'TABLES', 'DEMO_TABLE', 'KEYS', 'variants_for', 'train_base', 'train_variant',
+           'predictor', 'unlabelled_stats', 'benchmark', 'score', 'run_experiments', 'table_markdown',
+           'results_markdown', 'error_figure', 'confidence_figure', 'curves_figure', 'reconstruction_figure',
+           'write_report', 'demo', 'demo_parser', 'demo_main']
 
 # %% ../nbs/15_experiments.ipynb #ab17f56a
 VARIANTS = {
@@ -33,6 +33,7 @@ VARIANTS = {
     'separate': dict(aps=False, acs=False, dist_loss=False),     # DEnet and Confnet trained separately
 }
 SINGLE = {'none', 'separate'}          # evaluated as one branch (A), as the paper's single-branch baselines
+ALIAS = {'none-dual': 'none'}          # analysis row: the two supervised branches with the confident-branch pick
 
 TABLES = {
     'II':   ('Comparison with classical and supervised stereo', [('SGM', 'sgm'), ('Stereo-UCL', 'stereo-ucl'), ('One supervised branch', 'none'), ('Dual branch, APS + ACS', 'both')]),
@@ -41,11 +42,12 @@ TABLES = {
     'VIII': ('Unidirectional vs bidirectional', [('Unidirectional', 'uni'), ('Bidirectional', 'both')]),
     'IX':   ('Joint vs separate learning (single branch)', [('Separate', 'separate'), ('Joint', 'none')]),
 }
-DEMO_TABLE = ('Headline: classical vs supervised vs semi-supervised', [('SGM', 'sgm'), ('One supervised branch', 'none'), ('Dual branch, APS + ACS', 'both')])
+DEMO_TABLE = ('Headline: classical vs supervised vs semi-supervised', [('SGM', 'sgm'), ('One supervised branch', 'none'),
+              ('Two supervised branches, confident pick (analysis)', 'none-dual'), ('Dual branch, APS + ACS', 'both')])
 
 def variants_for(tables) -> list[str]:
     "The trained variants the given tables need, in a fixed order."
-    need = {k for t in tables for _, k in TABLES[t][1]}
+    need = {ALIAS.get(k, k) for t in tables for _, k in (TABLES[t] if t in TABLES else DEMO_TABLE)[1]}
     return [v for v in VARIANTS if v in need]
 
 # %% ../nbs/15_experiments.ipynb #2e414f1a
@@ -119,9 +121,10 @@ def run_experiments(cfg: Config, out, tables=('II', 'VI', 'VII', 'VIII', 'IX'), 
     out = Path(out); out.mkdir(parents=True, exist_ok=True)
     t0, spec = time.time(), {t: TABLES[t] if t in TABLES else DEMO_TABLE for t in tables}
     methods = list(dict.fromkeys(k for _, rows in spec.values() for _, k in rows))
-    trained = [m for m in methods if m in VARIANTS]
+    trained = variants_for(tables)
     base = train_base(cfg, out / 'runs', progress, reuse) if trained else None
     paths = {m: train_variant(cfg, m, out / 'runs', base, progress, reuse) for m in trained}
+    paths.update({a: paths[m] for a, m in ALIAS.items() if a in methods})
     data = benchmark(cfg)
     scored = {m: score(m, cfg, data, paths.get(m), progress) for m in methods}
     res = {'config': cfg.to_dict(), 'seconds': round(time.time() - t0, 1), 'n_test': len(data['test']),
@@ -148,7 +151,7 @@ def table_markdown(res: dict, t: str) -> str:
     tab = res['tables'][t]
     scu = t in ('VII', 'VIII', 'II', 'DEMO')
     head = ['Method', '>1px (%)', '>2px (%)', '>3px (%)', 'MAE (px)', 'RMSE (px)', 'density (%)'] + (['SCU'] if scu else []) + ['p (MAE) vs last', 'p (>3px) vs last']
-    lines = [f"**Table {t}: {tab['title']}** ({res['n_test']} test pairs, mean ± std over pairs)", '',
+    lines = [f"**{'Headline' if t == 'DEMO' else 'Table ' + t}: {tab['title']}** ({res['n_test']} test pairs, mean ± std over pairs)", '',
              '| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     for label, m in tab['rows']:
         s = res['methods'][m]['summary']
@@ -232,7 +235,7 @@ def write_report(res: dict, out, cfg: Config) -> Path:
     (rep / 'table.md').write_text(md + '\n')
     (rep / 'table.json').write_text(json.dumps({m: v['summary'] for m, v in res['methods'].items()} | {'tables': res['tables'], 'seconds': res['seconds']}, indent=1, default=str))
     data = benchmark(cfg)
-    methods = [m for m in ('sgm', 'none', 'both') if m in res['methods']]
+    methods = [m for m in ('sgm', 'none', 'both') if m in res['methods']]   # error maps: the headline methods
     figs = {'errors': lambda: error_figure(res, data, cfg, methods),
             'confidence': lambda: confidence_figure(res, data),
             'curves': lambda: curves_figure(out),
@@ -264,7 +267,7 @@ def demo_main(argv=None) -> int:
     "`bsdual demo ...`: run, print the table, write the report; returns the exit status."
     a = demo_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     cfg = config_from_args(a)
-    tables = tuple(TABLES) if a.tables == 'all' else tuple(t.strip() for t in a.tables.split(',') if t.strip())
+    tables = ('DEMO',) + tuple(TABLES) if a.tables == 'all' else tuple(t.strip() for t in a.tables.split(',') if t.strip())
     bad = [t for t in tables if t not in TABLES and t != 'DEMO']
     if bad: print(f'bsdual demo: --tables: unknown table(s) {bad} (choose DEMO or {", ".join(TABLES)})', file=sys.stderr); return 2
     t0 = time.time()

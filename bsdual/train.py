@@ -579,7 +579,7 @@ class Trainer:
                 if self.global_step % cfg.checkpoint_every == 0:
                     self.checkpoint(kind, model, opt, sched, scaler, {'stage': stage, 'stage_done': False, 'epoch': epoch, 'step': k + 1})
             if bar: bar.close()
-            if (epoch + 1) % cfg.val_every == 0 or epoch + 1 == epochs:
+            if (epoch + 1) % (cfg.val_every or max(1, epochs // 10)) == 0 or epoch + 1 == epochs:   # val_every 0: ~10 times a stage
                 ev = evaluate(model, kind, self.data, cfg, self.ctx)
                 rec = {'stage': stage, 'epoch': epoch, 'global_step': self.global_step, **ev}
                 self.history.append(rec)
