@@ -15,8 +15,8 @@ their plain sums (`--loss sum`: stride-0 gradients, so the figure is the network
 mmapped and returned to the OS when freed; without it glibc raises the threshold dynamically up to
 32 MiB and freed 25 MiB volumes stay in the heap, fragmenting it: peak RSS > peak live memory).
 `CPU` is the process CPU time of that run (user + system, both threads; OpenMP spin-waits included).
-FLOPs are counted from the convolution shapes (forward hooks); a training step is counted as 3x the
-forward convolution FLOPs (forward, input gradient, weight gradient).
+FLOPs are counted by `torch.utils.flop_counter.FlopCounterMode` in an untimed run: every convolution and
+matrix product, forward and (for the training step) backward, as executed.
 """
 import argparse, json, os, resource, statistics, subprocess, sys, time
 
@@ -33,22 +33,12 @@ def peak_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def conv_flops(model, run):
-    "Forward FLOPs (2 x MACs) of every Conv2d/Conv3d/ConvTranspose3d/Conv1d during `run()`."
-    total = [0]
-    def hook(m, inp, out):
-        w = m.weight
-        k = w[0].numel() if not isinstance(m, torch.nn.ConvTranspose3d) else w.shape[1] * w[0, 0].numel()
-        if isinstance(m, torch.nn.ConvTranspose3d):       # every input voxel meets every tap
-            total[0] += 2 * inp[0].numel() * w.shape[1] * w[0, 0].numel()
-        else:
-            total[0] += 2 * out.numel() * k
-    hs = [m.register_forward_hook(hook) for m in model.modules()
-          if isinstance(m, (torch.nn.Conv1d, torch.nn.Conv2d, torch.nn.Conv3d, torch.nn.ConvTranspose3d))]
-    with torch.no_grad():
+def counted_flops(run):
+    "FLOPs of `run()` as counted by torch.utils.flop_counter (convolutions and matrix products, fwd and bwd)."
+    from torch.utils.flop_counter import FlopCounterMode
+    with FlopCounterMode(display=False) as fc:
         run()
-    for h in hs: h.remove()
-    return total[0]
+    return fc.get_total_flops()
 
 
 def build(preset, attention=True):
@@ -87,20 +77,22 @@ def phase_train(args, preset='paper', H=256, W=256, B=1):
     g = torch.Generator().manual_seed(0)
     l, r = torch.rand(B, 3, H, W, generator=g), torch.rand(B, 3, H, W, generator=g)
     model.train()
-    flops = conv_flops(model, lambda: model(l, r))
     opt = torch.optim.Adam(model.parameters(), 1e-3)
+    red = (lambda v: v.float().sum()) if args.loss == 'sum' else (lambda v: v.float().mean())
+    def fwd_bwd():
+        heads = model(l, r)
+        sum(red(v) for h in heads for v in h.values()).backward()
     base = rss_mb()
     def step():
         opt.zero_grad(set_to_none=True)
-        heads = model(l, r)
-        red = (lambda v: v.float().sum()) if args.loss == 'sum' else (lambda v: v.float().mean())
-        loss = sum(red(v) for h in heads for v in h.values())
-        loss.backward()
+        fwd_bwd()
         opt.step()
     t, cpu = timed(step, args.reps)
+    peak = peak_mb()
+    flops = counted_flops(fwd_bwd)                         # after the timed steps: not in the peak
     return {'preset': preset, 'size': f'{B}x3x{H}x{W}', 'S': cfg.max_disp, 'attention': cfg.attention,
-            'confnet': with_conf, 'train_step_s': t, 'cpu_s': cpu, 'load': os.getloadavg()[0], 'peak_rss_mb': peak_mb(), 'rss_before_mb': base,
-            'train_gflop': 3 * flops / 1e9, 'gflops': 3 * flops / t / 1e9}
+            'confnet': with_conf, 'train_step_s': t, 'cpu_s': cpu, 'load': os.getloadavg()[0], 'peak_rss_mb': peak, 'rss_before_mb': base,
+            'train_gflop': flops / 1e9, 'gflops': flops / t / 1e9}
 
 
 def phase_infer(args, H=256, W=512):
@@ -108,14 +100,15 @@ def phase_infer(args, H=256, W=512):
     g = torch.Generator().manual_seed(0)
     l, r = torch.rand(1, 3, H, W, generator=g), torch.rand(1, 3, H, W, generator=g)
     model.eval()
-    flops = conv_flops(model, lambda: model(l, r))
-    base = rss_mb()
     def run():
         with torch.no_grad():
             model(l, r)
+    base = rss_mb()
     t, cpu = timed(run, args.reps)
+    peak = peak_mb()
+    flops = counted_flops(run)
     return {'preset': 'paper', 'size': f'1x3x{H}x{W}', 'S': cfg.max_disp, 'attention': cfg.attention,
-            'confnet': with_conf, 'infer_s': t, 'cpu_s': cpu, 'load': os.getloadavg()[0], 'peak_rss_mb': peak_mb(), 'rss_before_mb': base,
+            'confnet': with_conf, 'infer_s': t, 'cpu_s': cpu, 'load': os.getloadavg()[0], 'peak_rss_mb': peak, 'rss_before_mb': base,
             'infer_gflop': flops / 1e9, 'gflops': flops / t / 1e9}
 
 

@@ -6,6 +6,7 @@
 from __future__ import annotations
 import torch
 import torch.nn as nn
+from .features import conv_bn_act, recompute_activations
 
 # %% auto #0
 __all__ = ['Confnet', 'Branch']
@@ -23,7 +24,10 @@ class Confnet(nn.Module):
     def forward(self, C):
         if C.dim() != 4 or C.shape[1] != self.S:
             raise ValueError(f'Confnet: expected a cost volume [B, {self.S}, H, W], got {tuple(C.shape)}')
-        return torch.sigmoid(self.net(C)).squeeze(1)              # [B, H, W]
+        conv_a, bn, _, conv_b = self.net
+        with recompute_activations():                              # lean BN+ReLU (03_features)
+            h = conv_bn_act(conv_a, bn, C)                         # [B, hidden, H, W]
+            return torch.sigmoid(conv_b(h)).squeeze(1)             # [B, H, W]
 
 # %% ../nbs/06_confnet.ipynb #2f467612
 from .denet import DEnet

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 # %% auto #0
-__all__ = ['shift_mask', 'shifted_right', 'concat_volume', 'gwc_volume', 'feature_volume']
+__all__ = ['shift_mask', 'shifted_right', 'concat_volume', 'gwc_band', 'gwc_volume', 'feature_volume']
 
 # %% ../nbs/04_cost_volume.ipynb #957de6c7
 def _check(fl, fr, D):
@@ -37,30 +37,45 @@ def concat_volume(fl: torch.Tensor, fr: torch.Tensor, D: int) -> torch.Tensor:
     return torch.cat([left, shifted_right(fr, D)], 1)        # [B, 2C, D, H, W]
 
 # %% ../nbs/04_cost_volume.ipynb #0d4537d0
-def gwc_volume(fl: torch.Tensor, fr: torch.Tensor, D: int, groups: int, block: int | None = None) -> torch.Tensor:
-    "C_group of Eq. 2: mean over each group's channels of F_l(x) * F_r(x-s), [B, G, D, H, W]."
+def _band_block(W: int, D: int) -> int:
+    "Left columns per block of the band product: the largest of 16, 8, 4 that divides W (else D)."
+    return next((t for t in (16, 8, 4) if W % t == 0), D)
+
+def gwc_band(fl, fr, D: int, groups: int, block: int | None = None) -> torch.Tensor:
+    "C_group of Eq. 2 as a strided view [B, G, H, nb, T, D] of a blocked band product (x = kT + i)."
     _check(fl, fr, D)
     B, C, H, W = fl.shape
     if C % groups: raise ValueError(f"channels ({C}) must be divisible by groups ({groups})")
-    T = block or D                                           # left columns per block
+    T = block or _band_block(W, D)                           # left columns per block
     nb = -(-W // T)
-    Wp = nb * T
-    cg = C // groups
-    # left: [B, G, H, nb, T, cg]
-    l = F.pad(fl, (0, Wp - W)).reshape(B, groups, cg, H, nb, T).permute(0, 1, 3, 4, 5, 2)
-    # right: columns x0-D+1 .. x0+T-1 of each block, [B, G, H, nb, cg, T+D-1]
-    r = F.pad(fr, (D - 1, Wp - W)).unfold(-1, T + D - 1, T)  # [B, C, H, nb, T+D-1]
-    r = r.reshape(B, groups, cg, H, nb, T + D - 1).permute(0, 1, 3, 4, 2, 5)
-    prod = torch.matmul(l, r) / cg                            # [B, G, H, nb, T, T+D-1]
-    # entry (i, j) pairs x = x0+i with x' = x0-D+1+j; x' = x-s  <=>  j = i + D-1-s
-    i = torch.arange(T, device=fl.device)[:, None]
-    s = torch.arange(D, device=fl.device)[None]
-    idx = (i + D - 1 - s).expand(B, groups, H, nb, T, D)
-    band = prod.gather(-1, idx)                               # [B, G, H, nb, T, D]
-    band = band.reshape(B, groups, H, Wp, D)[:, :, :, :W]    # [B, G, H, W, D]
-    return band.permute(0, 1, 4, 2, 3)                        # [B, G, D, H, W]
+    Wp, cg, L = nb * T, C // groups, T + D - 1
+    # left, scaled by 1/cg (the group mean; exact when cg is a power of 2): [B, G, H, nb, T, cg]
+    l = (F.pad(fl, (0, Wp - W)) / cg).view(B, groups, cg, H, nb, T).permute(0, 1, 3, 4, 5, 2)
+    # right: block k meets x' = x0+T-1 down to x0-D+1 (x0 = kT, reversed): [B, G, H, nb, cg, T+D-1]
+    r = F.pad(fr, (D - 1, Wp - W)).unfold(-1, L, T).flip(-1)            # [B, C, H, nb, T+D-1]
+    r = r.view(B, groups, cg, H, nb, L).permute(0, 1, 3, 4, 2, 5)
+    prod = torch.matmul(l, r)                                # [B, G, H, nb, T, T+D-1], contiguous
+    # entry (i, j) pairs x = x0+i with x' = x0+T-1-j; x' = x-s  <=>  j = T-1-i+s: a strided band
+    st = prod.stride()
+    return prod.as_strided((B, groups, H, nb, T, D), (*st[:4], st[4] - 1, 1), prod.storage_offset() + T - 1)
+
+def gwc_volume(fl: torch.Tensor, fr: torch.Tensor, D: int, groups: int, block: int | None = None) -> torch.Tensor:
+    "C_group of Eq. 2: mean over each group's channels of F_l(x) * F_r(x-s), [B, G, D, H, W]."
+    band = gwc_band(fl, fr, D, groups, block)                # [B, G, H, nb, T, D]
+    B, G, H, nb, T, _ = band.shape
+    W = fl.shape[-1]
+    return band.reshape(B, G, H, nb * T, D)[:, :, :, :W].permute(0, 1, 4, 2, 3)   # [B, G, D, H, W]
 
 # %% ../nbs/04_cost_volume.ipynb #eba00d60
 def feature_volume(fl, fr, gl, gr, D: int, groups: int) -> torch.Tensor:
-    "C_feat = concat(C_concat(gl, gr), C_group(fl, fr)): [B, 2*Cc + G, D, H, W]."
-    return torch.cat([concat_volume(gl, gr, D), gwc_volume(fl, fr, D, groups)], 1)
+    "C_feat = concat(C_concat(gl, gr), C_group(fl, fr)): [B, 2*Cc + G, D, H, W], in channels_last_3d layout."
+    band = gwc_band(fl, fr, D, groups)                       # [B, G, H, nb, T, D]
+    B, G, H, nb, T, _ = band.shape
+    W = fl.shape[-1]
+    if nb * T != W:                                          # padded blocks: plain concat, then the layout
+        v = torch.cat([concat_volume(gl, gr, D), gwc_volume(fl, fr, D, groups)], 1)
+        return v.contiguous(memory_format=torch.channels_last_3d)
+    cv = concat_volume(gl, gr, D).permute(0, 2, 3, 4, 1)     # [B, D, H, W, 2Cc], a view
+    cv = cv.reshape(B, D, H, nb, T, -1)
+    v = torch.cat([cv, band.permute(0, 5, 2, 3, 4, 1)], -1)  # [B, D, H, nb, T, 2Cc + G]: one copy
+    return v.view(B, D, H, W, -1).permute(0, 4, 1, 2, 3)     # [B, 2Cc + G, D, H, W], channels_last_3d

@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 import torch.nn.functional as F
-from .features import FeatureExtractor, Compress, init_weights
+from .features import FeatureExtractor, Compress, init_weights, ConvBN, recompute_activations
 from .cost_volume import feature_volume
 
 # %% auto #0
@@ -15,16 +15,15 @@ __all__ = ['conv_bn3d', 'deconv_bn3d', 'ResBlock3d', 'DisparityAttention', 'Atte
            'upsample_cost', 'disparity_probability', 'disparity_regression', 'head_outputs', 'DEnet']
 
 # %% ../nbs/05_denet.ipynb #2466fc1a
-def conv_bn3d(cin: int, cout: int, stride: int = 1, relu: bool = True) -> nn.Sequential:
-    "3x3x3 conv3d + BN (+ ReLU): the Table I default for 3D layers."
+def conv_bn3d(cin: int, cout: int, stride: int = 1, relu: bool = True) -> ConvBN:
+    "3x3x3 conv3d + BN (+ ReLU): the Table I default for 3D layers (lean in training, folded at inference)."
     layers = [nn.Conv3d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm3d(cout)]
     if relu: layers.append(nn.ReLU(inplace=True))
-    return nn.Sequential(*layers)
+    return ConvBN(*layers)
 
 def deconv_bn3d(cin: int, cout: int) -> nn.Sequential:
     "deconv3d* of Table I: stride-2 transposed 3x3x3 conv + BN, no ReLU (doubles D, H, W)."
-    return nn.Sequential(nn.ConvTranspose3d(cin, cout, 3, 2, 1, output_padding=1, bias=False),
-                         nn.BatchNorm3d(cout))
+    return ConvBN(nn.ConvTranspose3d(cin, cout, 3, 2, 1, output_padding=1, bias=False), nn.BatchNorm3d(cout))
 
 class ResBlock3d(nn.Module):
     "Residual 3D block: two conv3d+BN (ReLU between), identity shortcut, ReLU after the sum."
@@ -33,7 +32,7 @@ class ResBlock3d(nn.Module):
         self.body = nn.Sequential(conv_bn3d(c, c), conv_bn3d(c, c, relu=False))
 
     def forward(self, x):                                    # [B, C, D, H, W]
-        return F.relu(self.body(x) + x, inplace=True)
+        return self.body[1](self.body[0](x), skip=x, relu=True)   # ReLU(BN(conv(.)) + x)
 
 # %% ../nbs/05_denet.ipynb #5668e4e2
 class DisparityAttention(nn.Module):
@@ -67,8 +66,8 @@ class AttentionUNet3d(nn.Module):
     def forward(self, x):                                    # (x): [B, C, D, H, W]
         y = self.enc1(x)                                     # (y): [B, 2C, D/2, H/2, W/2]
         z = self.att(self.enc2(y))                           # [B, 4C, D/4, H/4, W/4]
-        y = F.relu(self.dec2(z) + y, inplace=True)           # [B, 2C, D/2, H/2, W/2]
-        x = F.relu(self.dec1(y) + x, inplace=True)           # [B, C, D, H, W]
+        y = self.dec2(z, skip=y, relu=True)                  # ReLU(deconv(z) + y): [B, 2C, D/2, H/2, W/2]
+        x = self.dec1(y, skip=x, relu=True)                  # ReLU(deconv(y) + x): [B, C, D, H, W]
         return self.out(x)
 
 # %% ../nbs/05_denet.ipynb #b41df8f2
@@ -111,11 +110,68 @@ def disparity_regression(P: torch.Tensor) -> torch.Tensor:
     s = torch.arange(S, device=P.device, dtype=P.dtype)
     return torch.matmul(s, P.reshape(B, S, H * W)).view(B, H, W)   # no [B, S, H, W] temporary
 
+
+
+# %% ../nbs/05_denet.ipynb #0097bbac
+def _interp(c, S, H, W):
+    "The three 1D interpolation matrices (disparity, rows, columns) for a [B, 1, d, h, w] cost."
+    d, h, w = c.shape[-3:]
+    kw = dict(device=c.device, dtype=c.dtype)
+    return interp_matrix(S, d, **kw), interp_matrix(H, h, **kw), interp_matrix(W, w, **kw)
+
+def _upsample_lastdim(c, A_s, A_h, A_w):
+    "Separable trilinear upsampling, disparity last: [B, 1, d, h, w] -> [B, H*W, S] (contiguous)."
+    B, _, d = c.shape[:3]
+    x = c[:, 0] @ A_w.T                                      # [B, d, h, W]
+    x = A_h @ x                                              # [B, d, H, W]
+    return x.reshape(B, d, -1).transpose(1, 2) @ A_s.T       # [B, H*W, S]
+
+class _HeadOutputs(torch.autograd.Function):
+    "Low-res cost -> (C, P, D) at full resolution; saves only P (which the caller holds anyway)."
+    @staticmethod
+    @torch.amp.custom_fwd(device_type='cuda', cast_inputs=torch.float32)
+    def forward(ctx, c, S, H, W):
+        ctx.set_materialize_grads(False)
+        A = _interp(c, S, H, W)
+        Cm = _upsample_lastdim(c, *A)                        # [B, H*W, S]
+        Pm = torch.softmax(Cm.neg(), -1)                     # Eq. 3, over disparity
+        s = torch.arange(S, device=c.device, dtype=c.dtype)
+        Dv = Pm @ s                                          # Eq. 4: [B, H*W]
+        B = c.shape[0]
+        C = Cm.view(B, H, W, S).permute(0, 3, 1, 2)          # [B, S, H, W], channels_last
+        P = Pm.view(B, H, W, S).permute(0, 3, 1, 2)
+        ctx.save_for_backward(P, s, *A)
+        ctx.shape = c.shape
+        return C, P, Dv.view(B, H, W)
+
+    @staticmethod
+    @torch.amp.custom_bwd(device_type='cuda')
+    def backward(ctx, gC, gP, gD):
+        P, s, A_s, A_h, A_w = ctx.saved_tensors
+        B, _, d, h, w = ctx.shape
+        S = P.shape[1]
+        Pm = P.permute(0, 2, 3, 1).reshape(B, -1, S)         # [B, H*W, S], a view
+        g = None                                             # dL/dP as [B, H*W, S]
+        if gD is not None: g = gD.reshape(B, -1, 1) * s      # D = sum_s s P(s)
+        if gP is not None:
+            gp = gP.permute(0, 2, 3, 1).reshape(B, -1, S)
+            g = gp.clone() if g is None else g.add_(gp)
+        gc = None                                            # dL/dC as [B, H*W, S]
+        if g is not None:                                    # P = softmax(-C): dC = P * (<P, g> - g)
+            dot = torch.einsum('bns,bns->bn', Pm, g).unsqueeze(-1)   # [B, H*W, 1]
+            gc = g.sub_(dot).mul_(Pm).neg_()
+        if gC is not None:
+            gcc = gC.permute(0, 2, 3, 1).reshape(B, -1, S)
+            gc = gcc.clone() if gc is None else gc.add_(gcc)
+        if gc is None: return None, None, None, None
+        x = (gc @ A_s).transpose(1, 2).reshape(B, d, A_h.shape[0], A_w.shape[0])   # [B, d, H, W]
+        x = A_h.T @ x                                        # [B, d, h, W]
+        return (x @ A_w)[:, None], None, None, None          # [B, 1, d, h, w]
+
 def head_outputs(c: torch.Tensor, S: int, H: int, W: int) -> dict:
     "A head's low-resolution cost [B,1,S/4,H/4,W/4] -> {'C': [B,S,H,W], 'P': [B,S,H,W], 'D': [B,H,W]}."
-    C = upsample_cost(c, S, H, W)
-    P = disparity_probability(C)
-    return {'C': C, 'P': P, 'D': disparity_regression(P)}
+    C, P, D = _HeadOutputs.apply(c, S, H, W)
+    return {'C': C, 'P': P, 'D': D}
 
 # %% ../nbs/05_denet.ipynb #6dac5779
 class DEnet(nn.Module):
@@ -150,11 +206,14 @@ class DEnet(nn.Module):
         f = self.features(x)                                 # [2B, 320, H/4, W/4], shared weights
         g = self.compress(f)                                 # [2B, 12, H/4, W/4]
         B = left.shape[0]
-        v = feature_volume(f[:B], f[B:], g[:B], g[B:], self.S // 4, self.cfg.groups)
-        return v.contiguous(memory_format=torch.channels_last_3d)
+        return feature_volume(f[:B], f[B:], g[:B], g[B:], self.S // 4, self.cfg.groups)
 
     def forward(self, left, right):
         self.check_input(left, right)
+        with recompute_activations():                        # lean BN+ReLU in training (03_features)
+            return self._forward(left, right)
+
+    def _forward(self, left, right):
         H, W = left.shape[-2:]
         x = self.dres1(self.dres0(self.volume(left, right)))  # [B, 32, S/4, H/4, W/4]
         costs = [self.heads[0](x)] if self.training else []

@@ -7,16 +7,133 @@ from __future__ import annotations
 import torch
 from torch import nn
 import torch.nn.functional as F
+from torch.utils.weak import WeakIdKeyDictionary
 
 # %% auto #0
-__all__ = ['conv_bn', 'ResBlock2d', 'init_weights', 'FeatureExtractor', 'Compress', 'extract_pair']
+__all__ = ['recompute_activations', 'lean_bn', 'bn_act', 'conv_bn_act', 'ConvBN', 'conv_bn', 'ResBlock2d', 'init_weights',
+           'FeatureExtractor', 'Compress', 'extract_pair']
 
 # %% ../nbs/03_features.ipynb #cb8f2b3a
-def conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1, relu: bool = True) -> nn.Sequential:
+class _Recipe:
+    "How to recompute y = act(BN(x) [+ skip]) from the saved BN input x (train-mode batch statistics)."
+    __slots__ = ('x', 'w', 'b', 'eps', 'relu', 'skip', 'cell', 'versions')
+    def __init__(self, x, w, b, eps, relu, skip):
+        self.x, self.w, self.b, self.eps, self.relu, self.skip = x, w, b, eps, relu, skip
+        self.cell = [None]                                   # the recomputed y, shared with the BN node
+        self.versions = (x._version, w._version, b._version)
+
+    def value(self):
+        "y, recomputed (the same BN kernel on the same x: the same bits) and cached until BN's backward."
+        if self.cell[0] is None:
+            if (self.x._version, self.w._version, self.b._version) != self.versions:
+                raise RuntimeError('bsdual: a tensor needed to recompute a BN+ReLU output in backward was '
+                                   'modified in place after the forward pass')
+            with torch.no_grad():
+                y = torch.native_batch_norm(self.x, self.w, self.b, None, None, True, 0.0, self.eps)[0]
+                if self.skip is not None: y += _unpack(self.skip)
+                if self.relu: y.relu_()
+            self.cell[0] = y
+        return self.cell[0]
+
+_RECIPES = WeakIdKeyDictionary()                            # output tensor -> its _Recipe (while it lives)
+_LEAN = [True]
+
+def _pack(t):
+    "saved_tensors_hooks pack: a lean BN+ReLU output is saved as its recipe, everything else as itself."
+    return _RECIPES.get(t, t) if _LEAN[0] else t
+
+def _unpack(p):
+    return p.value() if isinstance(p, _Recipe) else p
+
+def recompute_activations():
+    "Context manager: inside it, autograd saves each lean BN(+add)+ReLU output as a recipe, not a tensor."
+    return torch.autograd.graph.saved_tensors_hooks(_pack, _unpack)
+
+class lean_bn:
+    "Context manager switching the lean BN+ReLU path off (`lean_bn(False)`: plain autograd) or on."
+    def __init__(self, enabled: bool = True): self.enabled = bool(enabled)
+    def __enter__(self): self.prev, _LEAN[0] = _LEAN[0], self.enabled
+    def __exit__(self, *exc): _LEAN[0] = self.prev
+
+class _BNAct(torch.autograd.Function):
+    "Train-mode BatchNorm (+ skip) (+ ReLU) whose output autograd never stores (see `_Recipe`)."
+    @staticmethod
+    def forward(ctx, x, w, b, skip, bn, relu, recipe):
+        m = bn.momentum
+        if bn.track_running_stats:
+            bn.num_batches_tracked.add_(1)
+            if m is None: m = 1.0 / float(bn.num_batches_tracked)
+        y, mean, invstd = torch.native_batch_norm(x, w, b, bn.running_mean, bn.running_var, True, m or 0.0, bn.eps)
+        if skip is not None: y += skip
+        if relu: y.relu_()
+        # everything through save_for_backward: released after this node's backward, as autograd does
+        ctx.save_for_backward(x, w, b, mean, invstd, skip)
+        ctx.eps, ctx.relu, ctx.cell = bn.eps, relu, recipe.cell
+        return y
+
+    @staticmethod
+    def backward(ctx, g):
+        x, w, b, mean, invstd, skip = ctx.saved_tensors       # skip: recomputed if it is a recipe
+        if ctx.relu:
+            y = ctx.cell[0]
+            if y is None:                                    # no consumer cached it: recompute
+                y = torch.native_batch_norm(x, w, b, None, None, True, 0.0, ctx.eps)[0]
+                if skip is not None: y += skip
+            g = torch.ops.aten.threshold_backward(g, y, 0)   # ReLU: no gradient where y <= 0
+        ctx.cell[0] = None
+        need = ctx.needs_input_grad
+        gx, gw, gb = torch.ops.aten.native_batch_norm_backward(
+            g, x, w, None, None, mean, invstd, True, ctx.eps, [need[0], need[1], need[2]])
+        return gx, gw, gb, (g if need[3] else None), None, None, None
+
+def _plain_bn(bn):
+    "True for an ordinary BatchNorm1d/2d/3d (not SyncBatchNorm or DistBatchNorm, which keep their own forward)."
+    return type(bn) in (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d) and bn.affine
+
+def bn_act(x, bn, relu: bool = True, skip=None):
+    "act(BN(x) [+ skip]) with ReLU if `relu`; in training with gradients, the lean fused version."
+    if (_LEAN[0] and bn.training and torch.is_grad_enabled() and _plain_bn(bn) and x.dtype == bn.weight.dtype
+            and x.numel() > x.shape[1]):
+        sk = None if skip is None else _RECIPES.get(skip, skip.detach())
+        recipe = _Recipe(x.detach(), bn.weight.detach(), bn.bias.detach(), bn.eps, relu, sk)
+        y = _BNAct.apply(x, bn.weight, bn.bias, skip, bn, relu, recipe)
+        _RECIPES[y] = recipe
+        return y
+    y = bn(x)
+    if skip is not None: y = y + skip
+    return F.relu(y, inplace=True) if relu else y
+
+def _fold(conv, bn):
+    "Eval-mode BN folded into the convolution: (weight, bias) with conv(x, weight, bias) = BN(conv(x))."
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)            # [cout]
+    shape = [1, -1] if isinstance(conv, nn.modules.conv._ConvTransposeNd) else [-1, 1]
+    w = conv.weight * scale.view(*shape, *[1] * (conv.weight.dim() - 2))
+    b = bn.bias - bn.running_mean * scale
+    if conv.bias is not None: b = b + conv.bias * scale
+    return w, b
+
+def conv_bn_act(conv, bn, x, relu: bool = True, skip=None):
+    "act(BN(conv(x)) [+ skip]): lean BN+ReLU in training, BN folded into the conv at inference."
+    if not bn.training and not torch.is_grad_enabled() and _plain_bn(bn) and bn.track_running_stats:
+        w, b = _fold(conv, bn)
+        if isinstance(conv, nn.ConvTranspose3d):
+            y = F.conv_transpose3d(x, w, b, conv.stride, conv.padding, conv.output_padding, conv.groups, conv.dilation)
+        else:
+            y = conv._conv_forward(x, w, b)
+        if skip is not None: y += skip
+        return y.relu_() if relu else y
+    return bn_act(conv(x), bn, relu, skip)
+
+class ConvBN(nn.Sequential):
+    "conv + BN (+ ReLU) of Table I, as a Sequential (same parameter names) whose forward is `conv_bn_act`."
+    def forward(self, x, skip=None, relu=None):
+        return conv_bn_act(self[0], self[1], x, len(self) > 2 if relu is None else relu, skip)
+
+def conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1, relu: bool = True) -> ConvBN:
     "A 2D convolution + BN (+ ReLU), padding k//2 (Table I default)."
     layers = [nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout)]
     if relu: layers.append(nn.ReLU(inplace=True))
-    return nn.Sequential(*layers)
+    return ConvBN(*layers)
 
 # %% ../nbs/03_features.ipynb #3f9f0b9a
 class ResBlock2d(nn.Module):
@@ -28,7 +145,8 @@ class ResBlock2d(nn.Module):
                       else conv_bn(cin, cout, 1, stride, relu=False))
 
     def forward(self, x):                                   # [B, cin, H, W]
-        return F.relu(self.body(x) + self.short(x), inplace=True)  # [B, cout, H/stride, W/stride]
+        # ReLU(BN(conv(h)) + shortcut), one lean layer: [B, cout, H/stride, W/stride]
+        return self.body[1](self.body[0](x), skip=self.short(x), relu=True)
 
 # %% ../nbs/03_features.ipynb #dc356a41
 def init_weights(module: nn.Module) -> nn.Module:
