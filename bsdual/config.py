@@ -45,6 +45,7 @@ class Config:
     attention: bool = _f(True, 'channel attention in each U-Net (off for ablation)')
     attention_reduction: int = _f(4, 'channel reduction ratio inside the attention block')
     confnet_channels: int = _f(0, 'hidden width of Confnet; 0 means S/3 (Table I)')
+    recompute_features: bool = _f(False, 'training: recompute the 2D features and C_feat in backward instead of storing them (less memory, slower)')
     # deep supervision
     deep_supervision: bool = _f(True, 'supervise every training head (else only the last)')
     value_weights: tuple[float, ...] = _f((0.5, 0.5, 0.7, 1.0), 'L_value weights of the 4 training heads')

@@ -7,7 +7,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 import torch.nn.functional as F
-from .features import FeatureExtractor, Compress, init_weights, ConvBN, recompute_activations
+from .features import FeatureExtractor, Compress, init_weights, ConvBN, recompute_activations, no_running_stats, lean_enabled
+from torch.utils.checkpoint import checkpoint
+import contextlib
 from .cost_volume import feature_volume
 
 # %% auto #0
@@ -134,7 +136,8 @@ class _HeadOutputs(torch.autograd.Function):
         ctx.set_materialize_grads(False)
         A = _interp(c, S, H, W)
         Cm = _upsample_lastdim(c, *A)                        # [B, H*W, S]
-        Pm = torch.softmax(Cm.neg(), -1)                     # Eq. 3, over disparity
+        Pm = Cm.neg()
+        torch._softmax(Pm, -1, False, out=Pm)                # Eq. 3, over disparity, in place
         s = torch.arange(S, device=c.device, dtype=c.dtype)
         Dv = Pm @ s                                          # Eq. 4: [B, H*W]
         B = c.shape[0]
@@ -200,13 +203,24 @@ class DEnet(nn.Module):
             raise ValueError(f"DEnet: image size {H}x{W} is not a multiple of 16; pad it first "
                              "(bsdual.data.pad_to_multiple; the Predictor does this)")
 
+    def _volume(self, x, B: int):
+        f = self.features(x)                                 # [2B, 320, H/4, W/4], shared weights
+        g = self.compress(f)                                 # [2B, 12, H/4, W/4]
+        return feature_volume(f[:B], f[B:], g[:B], g[B:], self.S // 4, self.cfg.groups)
+
+    def _plain_2d(self) -> bool:
+        "True when the 2D part may be recomputed: lean layers on, no autocast, only ordinary BatchNorms."
+        return lean_enabled() and not torch.is_autocast_enabled() and all(
+            type(m) is nn.BatchNorm2d for m in [*self.features.modules(), *self.compress.modules()]
+            if isinstance(m, nn.modules.batchnorm._BatchNorm))
+
     def volume(self, left, right):
         "C_feat [B, 64, S/4, H/4, W/4] (channels_last_3d) from the two views."
         x = torch.cat([left, right], 0).contiguous(memory_format=torch.channels_last)
-        f = self.features(x)                                 # [2B, 320, H/4, W/4], shared weights
-        g = self.compress(f)                                 # [2B, 12, H/4, W/4]
-        B = left.shape[0]
-        return feature_volume(f[:B], f[B:], g[:B], g[B:], self.S // 4, self.cfg.groups)
+        if self.training and torch.is_grad_enabled() and self.cfg.recompute_features and self._plain_2d():
+            return checkpoint(self._volume, x, left.shape[0], use_reentrant=False,
+                              context_fn=lambda: (contextlib.nullcontext(), no_running_stats()))
+        return self._volume(x, left.shape[0])
 
     def forward(self, left, right):
         self.check_input(left, right)

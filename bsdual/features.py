@@ -10,26 +10,27 @@ import torch.nn.functional as F
 from torch.utils.weak import WeakIdKeyDictionary
 
 # %% auto #0
-__all__ = ['recompute_activations', 'lean_bn', 'bn_act', 'conv_bn_act', 'ConvBN', 'conv_bn', 'ResBlock2d', 'init_weights',
-           'FeatureExtractor', 'Compress', 'extract_pair']
+__all__ = ['no_running_stats', 'recompute_activations', 'lean_enabled', 'lean_bn', 'bn_act', 'conv_bn_act', 'ConvBN', 'conv_bn',
+           'ResBlock2d', 'init_weights', 'FeatureExtractor', 'Compress', 'extract_pair']
 
 # %% ../nbs/03_features.ipynb #cb8f2b3a
 class _Recipe:
     "How to recompute y = act(BN(x) [+ skip]) from the saved BN input x (train-mode batch statistics)."
-    __slots__ = ('x', 'w', 'b', 'eps', 'relu', 'skip', 'cell', 'versions')
-    def __init__(self, x, w, b, eps, relu, skip):
-        self.x, self.w, self.b, self.eps, self.relu, self.skip = x, w, b, eps, relu, skip
+    __slots__ = ('x', 'w', 'b', 'relu', 'skip', 'cell', 'versions', 'alpha', 'beta')
+    def __init__(self, x, w, b, relu, skip):
+        self.x, self.w, self.b, self.relu, self.skip = x, w, b, relu, skip
         self.cell = [None]                                   # the recomputed y, shared with the BN node
         self.versions = (x._version, w._version, b._version)
+        self.alpha = self.beta = None                        # BN as y = alpha * x + beta, set by the forward
 
     def value(self):
-        "y, recomputed (the same BN kernel on the same x: the same bits) and cached until BN's backward."
+        "y, recomputed (BN's own affine form alpha*x + beta: the same bits) and cached until BN's backward."
         if self.cell[0] is None:
             if (self.x._version, self.w._version, self.b._version) != self.versions:
                 raise RuntimeError('bsdual: a tensor needed to recompute a BN+ReLU output in backward was '
                                    'modified in place after the forward pass')
             with torch.no_grad():
-                y = torch.native_batch_norm(self.x, self.w, self.b, None, None, True, 0.0, self.eps)[0]
+                y = _affine(self.x, self.alpha, self.beta)
                 if self.skip is not None: y += _unpack(self.skip)
                 if self.relu: y.relu_()
             self.cell[0] = y
@@ -37,6 +38,12 @@ class _Recipe:
 
 _RECIPES = WeakIdKeyDictionary()                            # output tensor -> its _Recipe (while it lives)
 _LEAN = [True]
+_STATS = [True]                                             # False while a checkpoint recomputes a forward
+
+class no_running_stats:
+    "Context manager: lean BN layers leave their running statistics alone (for a recomputed forward)."
+    def __enter__(self): self.prev, _STATS[0] = _STATS[0], False
+    def __exit__(self, *exc): _STATS[0] = self.prev
 
 def _pack(t):
     "saved_tensors_hooks pack: a lean BN+ReLU output is saved as its recipe, everything else as itself."
@@ -49,23 +56,39 @@ def recompute_activations():
     "Context manager: inside it, autograd saves each lean BN(+add)+ReLU output as a recipe, not a tensor."
     return torch.autograd.graph.saved_tensors_hooks(_pack, _unpack)
 
+def lean_enabled() -> bool:
+    "Whether the lean BN+ReLU layers (and BN folding) are on (see `lean_bn`)."
+    return _LEAN[0]
+
 class lean_bn:
-    "Context manager switching the lean BN+ReLU path off (`lean_bn(False)`: plain autograd) or on."
+    "Context manager switching the lean BN+ReLU layers and BN folding off (`lean_bn(False)`: plain PyTorch) or on."
     def __init__(self, enabled: bool = True): self.enabled = bool(enabled)
     def __enter__(self): self.prev, _LEAN[0] = _LEAN[0], self.enabled
     def __exit__(self, *exc): _LEAN[0] = self.prev
+
+def _bn_terms(w, b, mean, invstd):
+    "Train-mode BN as an affine map per channel: alpha = w * invstd, beta = b - mean * alpha (as BN's CPU kernel)."
+    alpha = invstd * w
+    return alpha, b - mean * alpha
+
+def _affine(x, alpha, beta):
+    "alpha * x + beta with alpha, beta broadcast along the channel axis (dim 1)."
+    shape = (1, -1) + (1,) * (x.dim() - 2)
+    return torch.addcmul(beta.view(shape), x, alpha.view(shape))
 
 class _BNAct(torch.autograd.Function):
     "Train-mode BatchNorm (+ skip) (+ ReLU) whose output autograd never stores (see `_Recipe`)."
     @staticmethod
     def forward(ctx, x, w, b, skip, bn, relu, recipe):
-        m = bn.momentum
-        if bn.track_running_stats:
+        m, track = bn.momentum, bn.track_running_stats and _STATS[0]
+        if track:
             bn.num_batches_tracked.add_(1)
             if m is None: m = 1.0 / float(bn.num_batches_tracked)
-        y, mean, invstd = torch.native_batch_norm(x, w, b, bn.running_mean, bn.running_var, True, m or 0.0, bn.eps)
+        rm, rv = (bn.running_mean, bn.running_var) if track else (None, None)
+        y, mean, invstd = torch.native_batch_norm(x, w, b, rm, rv, True, m or 0.0, bn.eps)
         if skip is not None: y += skip
         if relu: y.relu_()
+        recipe.alpha, recipe.beta = _bn_terms(w.detach(), b.detach(), mean, invstd)
         # everything through save_for_backward: released after this node's backward, as autograd does
         ctx.save_for_backward(x, w, b, mean, invstd, skip)
         ctx.eps, ctx.relu, ctx.cell = bn.eps, relu, recipe.cell
@@ -77,7 +100,7 @@ class _BNAct(torch.autograd.Function):
         if ctx.relu:
             y = ctx.cell[0]
             if y is None:                                    # no consumer cached it: recompute
-                y = torch.native_batch_norm(x, w, b, None, None, True, 0.0, ctx.eps)[0]
+                y = _affine(x, *_bn_terms(w, b, mean, invstd))
                 if skip is not None: y += skip
             g = torch.ops.aten.threshold_backward(g, y, 0)   # ReLU: no gradient where y <= 0
         ctx.cell[0] = None
@@ -95,11 +118,14 @@ def bn_act(x, bn, relu: bool = True, skip=None):
     if (_LEAN[0] and bn.training and torch.is_grad_enabled() and _plain_bn(bn) and x.dtype == bn.weight.dtype
             and x.numel() > x.shape[1]):
         sk = None if skip is None else _RECIPES.get(skip, skip.detach())
-        recipe = _Recipe(x.detach(), bn.weight.detach(), bn.bias.detach(), bn.eps, relu, sk)
+        recipe = _Recipe(x.detach(), bn.weight.detach(), bn.bias.detach(), relu, sk)
         y = _BNAct.apply(x, bn.weight, bn.bias, skip, bn, relu, recipe)
         _RECIPES[y] = recipe
         return y
-    y = bn(x)
+    if not _STATS[0] and bn.training and _plain_bn(bn):      # a recomputed forward: batch statistics only
+        y = F.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias, True, 0.0, bn.eps)  # momentum 0
+    else:
+        y = bn(x)
     if skip is not None: y = y + skip
     return F.relu(y, inplace=True) if relu else y
 
@@ -114,7 +140,7 @@ def _fold(conv, bn):
 
 def conv_bn_act(conv, bn, x, relu: bool = True, skip=None):
     "act(BN(conv(x)) [+ skip]): lean BN+ReLU in training, BN folded into the conv at inference."
-    if not bn.training and not torch.is_grad_enabled() and _plain_bn(bn) and bn.track_running_stats:
+    if _LEAN[0] and not bn.training and not torch.is_grad_enabled() and _plain_bn(bn) and bn.track_running_stats:
         w, b = _fold(conv, bn)
         if isinstance(conv, nn.ConvTranspose3d):
             y = F.conv_transpose3d(x, w, b, conv.stride, conv.padding, conv.output_padding, conv.groups, conv.dilation)

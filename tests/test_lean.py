@@ -1,0 +1,162 @@
+"Tests of the memory-lean training layers (bsdual.features: lean BN+ReLU, BN folding) inside DEnet and Branch."
+import gc
+
+import pytest
+import torch
+
+import bsdual.features as fm
+from bsdual.config import load_preset
+from bsdual.confnet import Branch
+from bsdual.denet import DEnet
+
+
+def _pair(cfg, B=2, dtype=torch.float64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.rand(B, 3, cfg.crop_h, cfg.crop_w, generator=g, dtype=dtype),
+            torch.rand(B, 3, cfg.crop_h, cfg.crop_w, generator=g, dtype=dtype))
+
+
+def _loss(heads):
+    "A loss that reaches every output of every head, with non-uniform weights."
+    total = 0
+    for i, h in enumerate(heads):
+        for k, v in h.items():
+            w = torch.linspace(-1, 1, v.shape[-1], dtype=v.dtype)
+            total = total + (i + 1) * (v * w).mean()
+    return total
+
+
+def _grads_and_stats(model, l, r, lean: bool):
+    model.zero_grad(set_to_none=True)
+    with fm.lean_bn(lean):
+        heads = model(l, r)
+        _loss(heads).backward()
+    grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+    return heads, grads, {n: b.clone() for n, b in model.named_buffers()}
+
+
+@pytest.mark.parametrize('recompute', [False, True])
+def test_lean_training_matches_plain_pytorch(recompute):
+    cfg = load_preset('micro', recompute_features=recompute)
+    torch.manual_seed(0)
+    lean_m = Branch(cfg).double().train()
+    plain_m = Branch(cfg).double().train()
+    plain_m.load_state_dict(lean_m.state_dict())
+    l, r = _pair(cfg)
+    h1, g1, b1 = _grads_and_stats(lean_m, l, r, True)
+    h2, g2, b2 = _grads_and_stats(plain_m, l, r, False)
+    for a, b in zip(h1, h2):
+        for k in a:
+            assert torch.allclose(a[k], b[k], rtol=1e-10, atol=1e-12), k
+    assert g1.keys() == g2.keys() and len(g1) == len(list(lean_m.parameters()))
+    for n in g1:
+        assert torch.allclose(g1[n], g2[n], rtol=1e-7, atol=1e-10), n
+    for n in b1:                                   # running statistics and batch counters: updated once
+        assert torch.allclose(b1[n].double(), b2[n].double(), rtol=1e-12, atol=1e-14), n
+
+
+def test_recompute_features_gives_the_same_numbers():
+    torch.manual_seed(0)
+    a = DEnet(load_preset('micro', recompute_features=False)).double().train()
+    b = DEnet(load_preset('micro', recompute_features=True)).double().train()
+    b.load_state_dict(a.state_dict())
+    l, r = _pair(a.cfg)
+    ha, ga, sa = _grads_and_stats(a, l, r, True)
+    hb, gb, sb = _grads_and_stats(b, l, r, True)
+    assert all(torch.equal(x['D'], y['D']) for x, y in zip(ha, hb))
+    for n in ga: assert torch.allclose(ga[n], gb[n], rtol=1e-12, atol=1e-14), n
+    for n in sa: assert torch.equal(sa[n], sb[n]), n          # no double update in the recomputation
+
+
+def test_retain_graph_and_repeated_grads():
+    "Several autograd.grad calls on one graph (as the gradient-routing tests do) see the same recomputed values."
+    cfg = load_preset('micro')
+    torch.manual_seed(0)
+    m = Branch(cfg).double().train()
+    l, r = _pair(cfg)
+    heads = m(l, r)
+    loss = _loss(heads)
+    ps = list(m.denet.parameters())
+    g1 = torch.autograd.grad(loss, ps, retain_graph=True)
+    g2 = torch.autograd.grad(loss, ps, retain_graph=True)
+    g3 = torch.autograd.grad(loss, ps)
+    for a, b, c in zip(g1, g2, g3):
+        assert torch.equal(a, b) and torch.equal(a, c)
+
+
+def test_no_recipe_outlives_its_graph():
+    cfg = load_preset('micro')
+    torch.manual_seed(0)
+    m = Branch(cfg).train()
+    opt = torch.optim.Adam(m.parameters(), 1e-3)
+    l, r = _pair(cfg, dtype=torch.float32)
+    for _ in range(3):
+        opt.zero_grad()
+        heads = m(l, r)
+        assert len(fm._RECIPES) == 0                  # every lean output died after the forward
+        _loss(heads).backward(); opt.step()
+        del heads
+    heads = m(l, r)                                   # a graph dropped without backward frees them too
+    del heads; gc.collect()
+    assert len(fm._RECIPES) == 0
+
+
+def test_training_memory_does_not_grow():
+    "The reverted first attempt leaked 25-50 MB per step; 20 micro steps must stay flat."
+    def rss():
+        with open('/proc/self/statm') as f: return int(f.read().split()[1]) * 4096 / 2**20
+    cfg = load_preset('micro')
+    torch.manual_seed(0)
+    m = Branch(cfg).train()
+    opt = torch.optim.Adam(m.parameters(), 1e-3)
+    l, r = _pair(cfg, B=4, dtype=torch.float32)
+    def step():
+        opt.zero_grad(); _loss(m(l, r)).backward(); opt.step()
+    for _ in range(5): step()
+    gc.collect(); before = rss()
+    for _ in range(20): step()
+    gc.collect()
+    assert rss() - before < 64, (before, rss())
+
+
+def test_eval_folding_matches_unfolded():
+    cfg = load_preset('micro')
+    torch.manual_seed(0)
+    m = Branch(cfg).double()
+    l, r = _pair(cfg)
+    m.train()
+    with torch.no_grad(): m(l, r)                      # non-trivial running statistics
+    m.eval()
+    with torch.no_grad():
+        folded = m(l, r)[-1]
+        with fm.lean_bn(False): plain = m(l, r)[-1]
+    for k in ('C', 'P', 'D', 'K'):
+        assert torch.allclose(folded[k], plain[k], rtol=1e-9, atol=1e-10), k
+
+
+def test_inplace_change_after_forward_is_an_error():
+    cb = fm.conv_bn(3, 4)
+    x = torch.randn(2, 3, 8, 8, requires_grad=True)
+    with fm.recompute_activations():
+        h = cb[0](x)
+        y = fm.bn_act(h, cb[1])
+        z = (y * y).sum()
+    with torch.no_grad(): h.add_(1)
+    with pytest.raises(RuntimeError, match='modified in place'):
+        z.backward()
+
+
+def test_eval_folding_float32_paper_layout():
+    "Folded BN in float32 with channels_last volumes (the inference path) agrees with unfolded BN."
+    cfg = load_preset('tiny')
+    torch.manual_seed(0)
+    m = DEnet(cfg)
+    l, r = _pair(cfg, B=1, dtype=torch.float32)
+    m.train()
+    with torch.no_grad(): m(l, r)
+    m.eval()
+    with torch.no_grad():
+        folded = m(l, r)[-1]
+        with fm.lean_bn(False): plain = m(l, r)[-1]
+    assert (folded['D'] - plain['D']).abs().max() < 1e-3
+    assert torch.allclose(folded['P'], plain['P'], atol=1e-5)
