@@ -1,16 +1,19 @@
 """DEnet benchmark on 2 CPU threads: paper-preset training step and inference, and the tiny training step.
 
 Usage: python benchmarks/bench_denet.py [--phases matmul,train,infer,tiny] [--reps 3] [--no-attention]
-                                        [--loss mean|sum] [--mmap-threshold BYTES]
+                                        [--loss sum|mean] [--recompute-features] [--mmap-threshold BYTES]
 
 Each phase runs in a fresh subprocess, so its peak memory is its own. Memory is the process's peak
 resident set size, `resource.getrusage(RUSAGE_SELF).ru_maxrss` (the whole Python process: interpreter,
 torch libraries, model, activations); `above model` subtracts the RSS measured just before the first step
 (after imports, model construction and input creation). Times are the best (minimum) of `--reps` steps after one
-warm-up step (the minimum, because other processes may share the CPU; the load average is printed). Training step = forward through all 4 DEnet heads and (when `bsdual.confnet.Branch` exists)
-the Confnet on each U-Net head, backward of the sum of the means of every head output (`--loss mean`,
-the default; each mean's backward materialises a full-size gradient, 8 x 48 MiB at the paper size) or of
-their plain sums (`--loss sum`: stride-0 gradients, so the figure is the network's own memory), Adam step.
+warm-up step (the minimum, because other processes may share the CPU; the load average is printed).
+Training step = forward through all 4 DEnet heads and the Confnet on each U-Net head (`bsdual.confnet.Branch`),
+backward of a stand-in loss that reaches every output (C, P, D of every head, K of every U-Net head), Adam step.
+The stand-in is the plain sum of every output (`--loss sum`, the default: its gradients are stride-0
+broadcasts, so the figure is the network's own memory) or the sum of their means (`--loss mean`, the
+default before 2026-12-14: each mean's backward materialises a full-size gradient, 8 x 48 MiB at the paper
+size, that no paper loss produces). `--recompute-features` sets the preset key of that name.
 `--mmap-threshold N` runs the phases with glibc's MALLOC_MMAP_THRESHOLD_=N (blocks >= N bytes are
 mmapped and returned to the OS when freed; without it glibc raises the threshold dynamically up to
 32 MiB and freed 25 MiB volumes stay in the heap, fragmenting it: peak RSS > peak live memory).
@@ -41,9 +44,12 @@ def counted_flops(run):
     return fc.get_total_flops()
 
 
-def build(preset, attention=True):
+def build(preset, args):
     from bsdual.config import load_preset
-    cfg = load_preset(preset) if attention else load_preset(preset, attention=False)
+    over = {}
+    if args.no_attention: over['attention'] = False
+    if args.recompute_features: over['recompute_features'] = True
+    cfg = load_preset(preset, **over)
     torch.manual_seed(0)
     try:
         from bsdual.confnet import Branch
@@ -72,7 +78,7 @@ def phase_matmul(args):
 
 
 def phase_train(args, preset='paper', H=256, W=256, B=1):
-    cfg, model, with_conf = build(preset, not args.no_attention)
+    cfg, model, with_conf = build(preset, args)
     if preset != 'paper': H, W, B = cfg.crop_h, cfg.crop_w, cfg.batch_size
     g = torch.Generator().manual_seed(0)
     l, r = torch.rand(B, 3, H, W, generator=g), torch.rand(B, 3, H, W, generator=g)
@@ -96,7 +102,7 @@ def phase_train(args, preset='paper', H=256, W=256, B=1):
 
 
 def phase_infer(args, H=256, W=512):
-    cfg, model, with_conf = build('paper', not args.no_attention)
+    cfg, model, with_conf = build('paper', args)
     g = torch.Generator().manual_seed(0)
     l, r = torch.rand(1, 3, H, W, generator=g), torch.rand(1, 3, H, W, generator=g)
     model.eval()
@@ -125,7 +131,8 @@ def main(argv=None):
     p.add_argument('--reps', type=int, default=3)
     p.add_argument('--threads', type=int, default=2)
     p.add_argument('--no-attention', action='store_true')
-    p.add_argument('--loss', choices=('mean', 'sum'), default='mean')
+    p.add_argument('--loss', choices=('mean', 'sum'), default='sum')
+    p.add_argument('--recompute-features', action='store_true')
     p.add_argument('--mmap-threshold', type=int, default=0)
     p.add_argument('--child', default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -138,13 +145,14 @@ def main(argv=None):
         cmd = [sys.executable, __file__, '--child', ph, '--reps', str(args.reps), '--threads', str(args.threads),
                '--loss', args.loss]
         if args.no_attention: cmd.append('--no-attention')
+        if args.recompute_features: cmd.append('--recompute-features')
         env = dict(os.environ, **({'MALLOC_MMAP_THRESHOLD_': str(args.mmap_threshold)} if args.mmap_threshold else {}))
         res = subprocess.run(cmd, capture_output=True, text=True, env=env)
         if res.returncode: sys.exit(f"phase {ph} failed:\n{res.stderr}")
         out[ph] = json.loads(res.stdout.strip().splitlines()[-1])
     mm = out.get('matmul', {}).get('matmul_gflops')
     print(f"torch {torch.__version__}, {args.threads} threads, attention={'off' if args.no_attention else 'on'}, "
-          f"best of {args.reps} after 1 warm-up, loss={args.loss}, "
+          f"best of {args.reps} after 1 warm-up, loss={args.loss}, recompute_features={args.recompute_features}, "
           f"MALLOC_MMAP_THRESHOLD_={args.mmap_threshold or 'glibc default'}, load average at end {os.getloadavg()[0]:.1f}")
     if mm: print(f"fp32 matmul 4096^2: {mm:.0f} GFLOP/s")
     for ph in ('train', 'tiny'):

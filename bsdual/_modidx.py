@@ -38,6 +38,7 @@ d = { 'settings': {'branch': 'main', 'doc_baseurl': '/', 'doc_host': '', 'git_ur
                                 'bsdual.confnet.Confnet.forward': ('confnet.html#confnet.forward', 'bsdual/confnet.py')},
             'bsdual.cost_volume': { 'bsdual.cost_volume._band_block': ('cost_volume.html#_band_block', 'bsdual/cost_volume.py'),
                                     'bsdual.cost_volume._check': ('cost_volume.html#_check', 'bsdual/cost_volume.py'),
+                                    'bsdual.cost_volume.concat_parts': ('cost_volume.html#concat_parts', 'bsdual/cost_volume.py'),
                                     'bsdual.cost_volume.concat_volume': ('cost_volume.html#concat_volume', 'bsdual/cost_volume.py'),
                                     'bsdual.cost_volume.feature_volume': ('cost_volume.html#feature_volume', 'bsdual/cost_volume.py'),
                                     'bsdual.cost_volume.gwc_band': ('cost_volume.html#gwc_band', 'bsdual/cost_volume.py'),

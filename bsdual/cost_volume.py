@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 # %% auto #0
-__all__ = ['shift_mask', 'shifted_right', 'concat_volume', 'gwc_band', 'gwc_volume', 'feature_volume']
+__all__ = ['shift_mask', 'shifted_right', 'concat_parts', 'concat_volume', 'gwc_band', 'gwc_volume', 'feature_volume']
 
 # %% ../nbs/04_cost_volume.ipynb #957de6c7
 def _check(fl, fr, D):
@@ -28,13 +28,16 @@ def shifted_right(fr: torch.Tensor, D: int) -> torch.Tensor:
     win = F.pad(fr, (D - 1, 0)).unfold(-1, W, 1)             # [B, C, H, D, W], window k = shift D-1-k
     return win.flip(3).permute(0, 1, 3, 2, 4)                # [B, C, D, H, W]
 
+def concat_parts(fl: torch.Tensor, fr: torch.Tensor, D: int):
+    "The two halves of C_concat: F_l(x) and F_r(x - s), each [B, C, D, H, W], zero where x < s."
+    _check(fl, fr, D)
+    W = fl.shape[-1]
+    m = shift_mask(D, W, fl.device).to(fl.dtype)[:, None]    # [D, 1, W]
+    return fl[:, :, None] * m, shifted_right(fr, D)
+
 def concat_volume(fl: torch.Tensor, fr: torch.Tensor, D: int) -> torch.Tensor:
     "C_concat of Eq. 1: [B, 2C, D, H, W], zero where x < s."
-    _check(fl, fr, D)
-    B, C, H, W = fl.shape
-    m = shift_mask(D, W, fl.device).to(fl.dtype)[:, None]    # [D, 1, W]
-    left = fl[:, :, None] * m                                # [B, C, D, H, W]
-    return torch.cat([left, shifted_right(fr, D)], 1)        # [B, 2C, D, H, W]
+    return torch.cat(concat_parts(fl, fr, D), 1)             # [B, 2C, D, H, W]
 
 # %% ../nbs/04_cost_volume.ipynb #0d4537d0
 def _band_block(W: int, D: int) -> int:
@@ -75,7 +78,6 @@ def feature_volume(fl, fr, gl, gr, D: int, groups: int) -> torch.Tensor:
     if nb * T != W:                                          # padded blocks: plain concat, then the layout
         v = torch.cat([concat_volume(gl, gr, D), gwc_volume(fl, fr, D, groups)], 1)
         return v.contiguous(memory_format=torch.channels_last_3d)
-    cv = concat_volume(gl, gr, D).permute(0, 2, 3, 4, 1)     # [B, D, H, W, 2Cc], a view
-    cv = cv.reshape(B, D, H, nb, T, -1)
-    v = torch.cat([cv, band.permute(0, 5, 2, 3, 4, 1)], -1)  # [B, D, H, nb, T, 2Cc + G]: one copy
+    parts = [p.permute(0, 2, 3, 4, 1).reshape(B, D, H, nb, T, -1) for p in concat_parts(gl, gr, D)]  # views
+    v = torch.cat([*parts, band.permute(0, 5, 2, 3, 4, 1)], -1)   # [B, D, H, nb, T, 2Cc + G]: one copy
     return v.view(B, D, H, W, -1).permute(0, 4, 1, 2, 3)     # [B, 2Cc + G, D, H, W], channels_last_3d

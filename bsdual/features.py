@@ -37,7 +37,7 @@ class _Recipe:
         return self.cell[0]
 
 _RECIPES = WeakIdKeyDictionary()                            # output tensor -> its _Recipe (while it lives)
-_LEAN = [True]
+_LEAN = [True, 1 << 18]                                     # on?, and the smallest activation (elements) made lean
 _STATS = [True]                                             # False while a checkpoint recomputes a forward
 
 class no_running_stats:
@@ -61,10 +61,14 @@ def lean_enabled() -> bool:
     return _LEAN[0]
 
 class lean_bn:
-    "Context manager switching the lean BN+ReLU layers and BN folding off (`lean_bn(False)`: plain PyTorch) or on."
-    def __init__(self, enabled: bool = True): self.enabled = bool(enabled)
-    def __enter__(self): self.prev, _LEAN[0] = _LEAN[0], self.enabled
-    def __exit__(self, *exc): _LEAN[0] = self.prev
+    "Context manager: lean BN+ReLU layers and BN folding off (`lean_bn(False)`: plain PyTorch) or on, for activations of at least `min_numel` elements."
+    def __init__(self, enabled: bool = True, min_numel: int | None = None):
+        self.enabled, self.min_numel = bool(enabled), min_numel
+    def __enter__(self):
+        self.prev = list(_LEAN)
+        _LEAN[0] = self.enabled
+        if self.min_numel is not None: _LEAN[1] = int(self.min_numel)
+    def __exit__(self, *exc): _LEAN[:] = self.prev
 
 def _bn_terms(w, b, mean, invstd):
     "Train-mode BN as an affine map per channel: alpha = w * invstd, beta = b - mean * alpha (as BN's CPU kernel)."
@@ -116,7 +120,7 @@ def _plain_bn(bn):
 def bn_act(x, bn, relu: bool = True, skip=None):
     "act(BN(x) [+ skip]) with ReLU if `relu`; in training with gradients, the lean fused version."
     if (_LEAN[0] and bn.training and torch.is_grad_enabled() and _plain_bn(bn) and x.dtype == bn.weight.dtype
-            and x.numel() > x.shape[1]):
+            and x.numel() >= _LEAN[1]):
         sk = None if skip is None else _RECIPES.get(skip, skip.detach())
         recipe = _Recipe(x.detach(), bn.weight.detach(), bn.bias.detach(), relu, sk)
         y = _BNAct.apply(x, bn.weight, bn.bias, skip, bn, relu, recipe)

@@ -10,6 +10,13 @@ from bsdual.confnet import Branch
 from bsdual.denet import DEnet
 
 
+@pytest.fixture(autouse=True)
+def lean_everywhere():
+    "The micro/tiny presets' activations are below the lean threshold: make every layer lean here."
+    with fm.lean_bn(True, min_numel=0):
+        yield
+
+
 def _pair(cfg, B=2, dtype=torch.float64, seed=0):
     g = torch.Generator().manual_seed(seed)
     return (torch.rand(B, 3, cfg.crop_h, cfg.crop_w, generator=g, dtype=dtype),
@@ -160,3 +167,12 @@ def test_eval_folding_float32_paper_layout():
         with fm.lean_bn(False): plain = m(l, r)[-1]
     assert (folded['D'] - plain['D']).abs().max() < 1e-3
     assert torch.allclose(folded['P'], plain['P'], atol=1e-5)
+
+
+def test_small_activations_take_the_plain_path():
+    with fm.lean_bn(True, min_numel=1 << 18):
+        cb = fm.conv_bn(3, 4)
+        y = cb(torch.randn(1, 3, 8, 8, requires_grad=True))
+        assert y not in fm._RECIPES
+        y = cb(torch.randn(1, 3, 256, 256, requires_grad=True))
+        assert y in fm._RECIPES
