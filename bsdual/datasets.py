@@ -12,6 +12,7 @@ import numpy as np
 import tifffile
 import torch
 from torch.utils.data import Dataset
+from .data import stereo_Q
 
 # %% auto #0
 __all__ = ['SCARED_CALIB_NAMES', 'SCARED_SUBJECTS', 'SCARED_TEST_SUBJECTS', 'SERVCT_COLOURS', 'DATASETS', 'DATASET_NAMES',
@@ -212,8 +213,8 @@ def read_kitti_calib(path, required=('P0', 'P1', 'P2', 'P3')) -> dict:
     return _require(out, path, required)
 
 def q_matrix(f: float, cx: float, cy: float, baseline: float, doffs: float = 0.0) -> np.ndarray:
-    "The reprojection matrix Q (OpenCV convention): Z = f*baseline/(d + doffs)."
-    return np.array([[1, 0, 0, -cx], [0, 1, 0, -cy], [0, 0, 0, f], [0, 0, 1 / baseline, doffs / baseline]], np.float64)
+    "The reprojection matrix Q (OpenCV convention) as numpy: Z = f*baseline/(d + doffs); see `bsdual.data.stereo_Q`."
+    return stereo_Q(f, baseline, cx, cy, doffs).numpy()
 
 # %% ../nbs/02_datasets.ipynb #18bee4fe
 def _gt(d, v, source):

@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from .metrics import to_numpy, disp_to_depth
+from .data import stereo_Q
 
 # %% auto #0
 __all__ = ['depth_to_disp', 'q_matrix', 'point_cloud', 'write_ply', 'read_ply', 'calibration', 'render_point_cloud',
@@ -22,8 +23,8 @@ def depth_to_disp(depth, f: float, baseline: float, doffs: float = 0.0) -> np.nd
 
 # %% ../nbs/13_reconstruction.ipynb #939337bc
 def q_matrix(f: float, baseline: float, cx: float, cy: float, doffs: float = 0.0) -> np.ndarray:
-    "OpenCV's disparity-to-depth matrix Q [4,4] for a rectified pair (Z = f*B/(d + doffs))."
-    return np.array([[1, 0, 0, -cx], [0, 1, 0, -cy], [0, 0, 0, f], [0, 0, 1 / baseline, doffs / baseline]], np.float64)
+    "OpenCV's disparity-to-depth matrix Q [4,4] for a rectified pair (Z = f*B/(d + doffs)), as numpy."
+    return stereo_Q(f, baseline, cx, cy, doffs).numpy()      # one builder for the whole package (01_data)
 
 # %% ../nbs/13_reconstruction.ipynb #5f307409
 def point_cloud(disp, image=None, Q=None, f=None, baseline=None, cx=None, cy=None, doffs: float = 0.0,
