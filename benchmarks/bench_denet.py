@@ -1,7 +1,7 @@
 """DEnet benchmark on 2 CPU threads: paper-preset training step and inference, and the tiny training step.
 
 Usage: python benchmarks/bench_denet.py [--phases matmul,train,infer,tiny] [--reps 3] [--no-attention]
-                                        [--loss sum|mean] [--recompute-features] [--mmap-threshold BYTES]
+                                        [--loss sum|mean] [--recompute-features preset|on|off] [--mmap-threshold BYTES]
 
 Each phase runs in a fresh subprocess, so its peak memory is its own. Memory is the process's peak
 resident set size, `resource.getrusage(RUSAGE_SELF).ru_maxrss` (the whole Python process: interpreter,
@@ -9,11 +9,13 @@ torch libraries, model, activations); `above model` subtracts the RSS measured j
 (after imports, model construction and input creation). Times are the best (minimum) of `--reps` steps after one
 warm-up step (the minimum, because other processes may share the CPU; the load average is printed).
 Training step = forward through all 4 DEnet heads and the Confnet on each U-Net head (`bsdual.confnet.Branch`),
-backward of a stand-in loss that reaches every output (C, P, D of every head, K of every U-Net head), Adam step.
+backward of a stand-in loss that reaches every output (C, P, D of every head, K of every U-Net head), Adam step;
+as in `bsdual.train`, the outputs are passed to the loss and dropped before backward.
 The stand-in is the plain sum of every output (`--loss sum`, the default: its gradients are stride-0
 broadcasts, so the figure is the network's own memory) or the sum of their means (`--loss mean`, the
 default before 2026-12-14: each mean's backward materialises a full-size gradient, 8 x 48 MiB at the paper
-size, that no paper loss produces). `--recompute-features` sets the preset key of that name.
+size, that no paper loss produces). `--recompute-features on|off` overrides the preset key of that name
+(on in the paper presets).
 `--mmap-threshold N` runs the phases with glibc's MALLOC_MMAP_THRESHOLD_=N (blocks >= N bytes are
 mmapped and returned to the OS when freed; without it glibc raises the threshold dynamically up to
 32 MiB and freed 25 MiB volumes stay in the heap, fragmenting it: peak RSS > peak live memory).
@@ -48,7 +50,7 @@ def build(preset, args):
     from bsdual.config import load_preset
     over = {}
     if args.no_attention: over['attention'] = False
-    if args.recompute_features: over['recompute_features'] = True
+    if args.recompute_features != 'preset': over['recompute_features'] = args.recompute_features == 'on'
     cfg = load_preset(preset, **over)
     torch.manual_seed(0)
     try:
@@ -87,7 +89,9 @@ def phase_train(args, preset='paper', H=256, W=256, B=1):
     red = (lambda v: v.float().sum()) if args.loss == 'sum' else (lambda v: v.float().mean())
     def fwd_bwd():
         heads = model(l, r)
-        sum(red(v) for h in heads for v in h.values()).backward()
+        loss = sum(red(v) for h in heads for v in h.values())
+        del heads                                          # as bsdual.train: the loss holds what backward needs
+        loss.backward()
     base = rss_mb()
     def step():
         opt.zero_grad(set_to_none=True)
@@ -132,7 +136,7 @@ def main(argv=None):
     p.add_argument('--threads', type=int, default=2)
     p.add_argument('--no-attention', action='store_true')
     p.add_argument('--loss', choices=('mean', 'sum'), default='sum')
-    p.add_argument('--recompute-features', action='store_true')
+    p.add_argument('--recompute-features', choices=('preset', 'on', 'off'), default='preset')
     p.add_argument('--mmap-threshold', type=int, default=0)
     p.add_argument('--child', default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -145,7 +149,7 @@ def main(argv=None):
         cmd = [sys.executable, __file__, '--child', ph, '--reps', str(args.reps), '--threads', str(args.threads),
                '--loss', args.loss]
         if args.no_attention: cmd.append('--no-attention')
-        if args.recompute_features: cmd.append('--recompute-features')
+        cmd += ['--recompute-features', args.recompute_features]
         env = dict(os.environ, **({'MALLOC_MMAP_THRESHOLD_': str(args.mmap_threshold)} if args.mmap_threshold else {}))
         res = subprocess.run(cmd, capture_output=True, text=True, env=env)
         if res.returncode: sys.exit(f"phase {ph} failed:\n{res.stderr}")

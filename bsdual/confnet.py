@@ -30,7 +30,7 @@ class Confnet(nn.Module):
             return torch.sigmoid(conv_b(h)).squeeze(1)             # [B, H, W]
 
 # %% ../nbs/06_confnet.ipynb #2f467612
-from .denet import DEnet
+from .denet import DEnet, detached_cost
 
 class Branch(nn.Module):
     "One branch: DEnet + Confnet; `forward(left, right)` -> DEnet's head dicts, U-Net heads with 'K' = confnet(C.detach())."
@@ -43,5 +43,5 @@ class Branch(nn.Module):
     def forward(self, left, right):
         heads = self.denet(left, right)                      # [{'C','P','D'}]: 4 in train(), 1 in eval()
         for h in heads[1:] if len(heads) > 1 else heads:
-            h['K'] = self.confnet(h['C'].detach())           # [B, H, W]
+            h['K'] = self.confnet(detached_cost(h['C']))     # C.detach(), recomputed for backward: [B, H, W]
         return heads

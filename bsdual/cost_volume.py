@@ -41,8 +41,8 @@ def concat_volume(fl: torch.Tensor, fr: torch.Tensor, D: int) -> torch.Tensor:
 
 # %% ../nbs/04_cost_volume.ipynb #0d4537d0
 def _band_block(W: int, D: int) -> int:
-    "Left columns per block of the band product: the largest of 16, 8, 4 that divides W (else D)."
-    return next((t for t in (16, 8, 4) if W % t == 0), D)
+    "Left columns per block of the band product: the largest of 32, 16, 8, 4 that divides W (else D)."
+    return next((t for t in (32, 16, 8, 4) if W % t == 0), D)
 
 def gwc_band(fl, fr, D: int, groups: int, block: int | None = None) -> torch.Tensor:
     "C_group of Eq. 2 as a strided view [B, G, H, nb, T, D] of a blocked band product (x = kT + i)."

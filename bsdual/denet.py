@@ -7,14 +7,17 @@ from __future__ import annotations
 import torch
 from torch import nn
 import torch.nn.functional as F
-from .features import FeatureExtractor, Compress, init_weights, ConvBN, recompute_activations, no_running_stats, lean_enabled
+from .features import (FeatureExtractor, Compress, init_weights, ConvBN, recompute_activations, no_running_stats,
+                             lean_enabled, Recompute, register_recompute)
+from torch.utils.weak import WeakIdKeyDictionary
 from torch.utils.checkpoint import checkpoint
 import contextlib
 from .cost_volume import feature_volume
 
 # %% auto #0
 __all__ = ['conv_bn3d', 'deconv_bn3d', 'ResBlock3d', 'DisparityAttention', 'AttentionUNet3d', 'CostHead', 'interp_matrix',
-           'upsample_cost', 'disparity_probability', 'disparity_regression', 'head_outputs', 'DEnet']
+           'upsample_cost', 'disparity_probability', 'disparity_regression', 'CostRecompute', 'VolumeRecompute',
+           'head_outputs', 'detached_cost', 'DEnet']
 
 # %% ../nbs/05_denet.ipynb #2466fc1a
 def conv_bn3d(cin: int, cout: int, stride: int = 1, relu: bool = True) -> ConvBN:
@@ -128,8 +131,13 @@ def _upsample_lastdim(c, A_s, A_h, A_w):
     x = A_h @ x                                              # [B, d, H, W]
     return x.reshape(B, d, -1).transpose(1, 2) @ A_s.T       # [B, H*W, S]
 
+def _probabilities(c, A):
+    "P of Eq. 3 as [B, H*W, S] from a head's low-res cost, in one buffer (as in the forward: the same bits)."
+    Pm = _upsample_lastdim(c, *A).neg_()
+    return torch._softmax(Pm, -1, False, out=Pm)
+
 class _HeadOutputs(torch.autograd.Function):
-    "Low-res cost -> (C, P, D) at full resolution; saves only P (which the caller holds anyway)."
+    "Low-res cost -> (C, P, D) at full resolution; keeps only the low-res cost, P is recomputed in backward."
     @staticmethod
     @torch.amp.custom_fwd(device_type='cuda', cast_inputs=torch.float32)
     def forward(ctx, c, S, H, W):
@@ -143,17 +151,16 @@ class _HeadOutputs(torch.autograd.Function):
         B = c.shape[0]
         C = Cm.view(B, H, W, S).permute(0, 3, 1, 2)          # [B, S, H, W], channels_last
         P = Pm.view(B, H, W, S).permute(0, 3, 1, 2)
-        ctx.save_for_backward(P, s, *A)
-        ctx.shape = c.shape
+        ctx.save_for_backward(c, s, *A)                      # 1/64 of C: P is recomputed in backward
         return C, P, Dv.view(B, H, W)
 
     @staticmethod
     @torch.amp.custom_bwd(device_type='cuda')
     def backward(ctx, gC, gP, gD):
-        P, s, A_s, A_h, A_w = ctx.saved_tensors
-        B, _, d, h, w = ctx.shape
-        S = P.shape[1]
-        Pm = P.permute(0, 2, 3, 1).reshape(B, -1, S)         # [B, H*W, S], a view
+        c, s, A_s, A_h, A_w = ctx.saved_tensors
+        B, _, d, h, w = c.shape
+        S = A_s.shape[0]
+        Pm = None
         g = None                                             # dL/dP as [B, H*W, S]
         if gD is not None: g = gD.reshape(B, -1, 1) * s      # D = sum_s s P(s)
         if gP is not None:
@@ -161,6 +168,7 @@ class _HeadOutputs(torch.autograd.Function):
             g = gp.clone() if g is None else g.add_(gp)
         gc = None                                            # dL/dC as [B, H*W, S]
         if g is not None:                                    # P = softmax(-C): dC = P * (<P, g> - g)
+            Pm = _probabilities(c, (A_s, A_h, A_w))          # [B, H*W, S]
             dot = torch.einsum('bns,bns->bn', Pm, g).unsqueeze(-1)   # [B, H*W, 1]
             gc = g.sub_(dot).mul_(Pm).neg_()
         if gC is not None:
@@ -171,10 +179,38 @@ class _HeadOutputs(torch.autograd.Function):
         x = A_h.T @ x                                        # [B, d, h, W]
         return (x @ A_w)[:, None], None, None, None          # [B, 1, d, h, w]
 
+class CostRecompute(Recompute):
+    "C recomputed from its head's low-resolution cost (one upsampling) instead of being stored for backward."
+    __slots__ = ('c', 'S', 'H', 'W')
+    def __init__(self, c, S, H, W): self.c, self.S, self.H, self.W = c, S, H, W
+    def value(self):
+        B = self.c.shape[0]
+        with torch.no_grad():
+            Cm = _upsample_lastdim(self.c, *_interp(self.c, self.S, self.H, self.W))
+        return Cm.view(B, self.H, self.W, self.S).permute(0, 3, 1, 2)   # as the forward's C: the same bits
+
+class VolumeRecompute(Recompute):
+    "C_feat recomputed from F and its compressed maps (which backward keeps anyway) instead of being stored."
+    __slots__ = ('f', 'g', 'B', 'D', 'G')
+    def __init__(self, f, g, B, D, G): self.f, self.g, self.B, self.D, self.G = f, g, B, D, G
+    def value(self):
+        f, g, B = self.f, self.g, self.B
+        with torch.no_grad():
+            return feature_volume(f[:B], f[B:], g[:B], g[B:], self.D, self.G)   # the same ops: the same bits
+
+_LOWRES = WeakIdKeyDictionary()                             # a head's C -> its CostRecompute (while C lives)
+
 def head_outputs(c: torch.Tensor, S: int, H: int, W: int) -> dict:
     "A head's low-resolution cost [B,1,S/4,H/4,W/4] -> {'C': [B,S,H,W], 'P': [B,S,H,W], 'D': [B,H,W]}."
     C, P, D = _HeadOutputs.apply(c, S, H, W)
+    if torch.is_grad_enabled() and c.requires_grad: _LOWRES[C] = CostRecompute(c.detach(), S, H, W)
     return {'C': C, 'P': P, 'D': D}
+
+def detached_cost(C: torch.Tensor) -> torch.Tensor:
+    "C.detach() that a later layer saves for backward as its recipe (`CostRecompute`), not as 48 MiB of floats."
+    Cd = C.detach()
+    r = _LOWRES.get(C)
+    return register_recompute(Cd, r) if r is not None else Cd
 
 # %% ../nbs/05_denet.ipynb #6dac5779
 class DEnet(nn.Module):
@@ -206,7 +242,10 @@ class DEnet(nn.Module):
     def _volume(self, x, B: int):
         f = self.features(x)                                 # [2B, 320, H/4, W/4], shared weights
         g = self.compress(f)                                 # [2B, 12, H/4, W/4]
-        return feature_volume(f[:B], f[B:], g[:B], g[B:], self.S // 4, self.cfg.groups)
+        v = feature_volume(f[:B], f[B:], g[:B], g[B:], self.S // 4, self.cfg.groups)
+        if v.requires_grad:                                  # the first conv3d saves a recipe, not 48 MiB
+            register_recompute(v, VolumeRecompute(f.detach(), g.detach(), B, self.S // 4, self.cfg.groups))
+        return v
 
     def _plain_2d(self) -> bool:
         "True when the 2D part may be recomputed: lean layers on, no autocast, only ordinary BatchNorms."

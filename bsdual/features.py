@@ -10,11 +10,21 @@ import torch.nn.functional as F
 from torch.utils.weak import WeakIdKeyDictionary
 
 # %% auto #0
-__all__ = ['no_running_stats', 'recompute_activations', 'lean_enabled', 'lean_bn', 'bn_act', 'conv_bn_act', 'ConvBN', 'conv_bn',
-           'ResBlock2d', 'init_weights', 'FeatureExtractor', 'Compress', 'extract_pair']
+__all__ = ['Recompute', 'register_recompute', 'no_running_stats', 'recompute_activations', 'lean_enabled', 'lean_bn', 'bn_act',
+           'conv_bn_act', 'ConvBN', 'conv_bn', 'ResBlock2d', 'init_weights', 'FeatureExtractor', 'Compress',
+           'extract_pair']
 
 # %% ../nbs/03_features.ipynb #cb8f2b3a
-class _Recipe:
+class Recompute:
+    "A saved tensor that autograd stores as a way to recompute it: `value()` gives the tensor back."
+    def value(self): raise NotImplementedError
+
+def register_recompute(t: torch.Tensor, recipe: Recompute) -> torch.Tensor:
+    "From now on (inside `recompute_activations`), autograd saves `t` as `recipe`; the entry dies with `t`."
+    if _LEAN[0]: _RECIPES[t] = recipe
+    return t
+
+class _Recipe(Recompute):
     "How to recompute y = act(BN(x) [+ skip]) from the saved BN input x (train-mode batch statistics)."
     __slots__ = ('x', 'w', 'b', 'relu', 'skip', 'cell', 'versions', 'alpha', 'beta')
     def __init__(self, x, w, b, relu, skip):
@@ -50,7 +60,7 @@ def _pack(t):
     return _RECIPES.get(t, t) if _LEAN[0] else t
 
 def _unpack(p):
-    return p.value() if isinstance(p, _Recipe) else p
+    return p.value() if isinstance(p, Recompute) else p
 
 def recompute_activations():
     "Context manager: inside it, autograd saves each lean BN(+add)+ReLU output as a recipe, not a tensor."
