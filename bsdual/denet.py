@@ -96,14 +96,23 @@ def interp_matrix(n_out: int, n_in: int, device=None, dtype=torch.float32) -> to
     A[torch.arange(n_out), i1] += l1
     return A.to(device=device, dtype=dtype)
 
-def upsample_cost(c: torch.Tensor, S: int, H: int, W: int) -> torch.Tensor:
-    "Trilinear upsampling (align_corners=False) of a head's [B, 1, S/4, H/4, W/4] cost to C [B, S, H, W]."
-    B, _, d, h, w = c.shape
+def _interp(c, S, H, W):
+    "The three 1D interpolation matrices (disparity, rows, columns) for a [B, 1, d, h, w] cost."
+    d, h, w = c.shape[-3:]
     kw = dict(device=c.device, dtype=c.dtype)
-    x = c[:, 0] @ interp_matrix(W, w, **kw).T                # [B, d, h, W]
-    x = interp_matrix(H, h, **kw) @ x                        # [B, d, H, W]
-    x = interp_matrix(S, d, **kw) @ x.reshape(B, d, H * W)   # [B, S, H*W]
-    return x.view(B, S, H, W)
+    return interp_matrix(S, d, **kw), interp_matrix(H, h, **kw), interp_matrix(W, w, **kw)
+
+def _upsample_lastdim(c, A_s, A_h, A_w):
+    "Separable trilinear upsampling, disparity last: [B, 1, d, h, w] -> [B, H*W, S] (contiguous)."
+    B, _, d = c.shape[:3]
+    x = c[:, 0] @ A_w.T                                      # [B, d, h, W]
+    x = A_h @ x                                              # [B, d, H, W]
+    return x.reshape(B, d, -1).transpose(1, 2) @ A_s.T       # [B, H*W, S]
+
+def upsample_cost(c: torch.Tensor, S: int, H: int, W: int) -> torch.Tensor:
+    "Trilinear upsampling (align_corners=False) of a head's [B, 1, S/4, H/4, W/4] cost to C [B, S, H, W] (channels_last)."
+    B = c.shape[0]
+    return _upsample_lastdim(c, *_interp(c, S, H, W)).view(B, H, W, S).permute(0, 3, 1, 2)
 
 def disparity_probability(C: torch.Tensor) -> torch.Tensor:
     "Eq. 3: P = softmax(-C) over the disparity axis (dim 1) of C [B, S, H, W]."
@@ -118,19 +127,6 @@ def disparity_regression(P: torch.Tensor) -> torch.Tensor:
 
 
 # %% ../nbs/05_denet.ipynb #0097bbac
-def _interp(c, S, H, W):
-    "The three 1D interpolation matrices (disparity, rows, columns) for a [B, 1, d, h, w] cost."
-    d, h, w = c.shape[-3:]
-    kw = dict(device=c.device, dtype=c.dtype)
-    return interp_matrix(S, d, **kw), interp_matrix(H, h, **kw), interp_matrix(W, w, **kw)
-
-def _upsample_lastdim(c, A_s, A_h, A_w):
-    "Separable trilinear upsampling, disparity last: [B, 1, d, h, w] -> [B, H*W, S] (contiguous)."
-    B, _, d = c.shape[:3]
-    x = c[:, 0] @ A_w.T                                      # [B, d, h, W]
-    x = A_h @ x                                              # [B, d, H, W]
-    return x.reshape(B, d, -1).transpose(1, 2) @ A_s.T       # [B, H*W, S]
-
 def _probabilities(c, A):
     "P of Eq. 3 as [B, H*W, S] from a head's low-res cost, in one buffer (as in the forward: the same bits)."
     Pm = _upsample_lastdim(c, *A).neg_()
@@ -184,10 +180,8 @@ class CostRecompute(Recompute):
     __slots__ = ('c', 'S', 'H', 'W')
     def __init__(self, c, S, H, W): self.c, self.S, self.H, self.W = c, S, H, W
     def value(self):
-        B = self.c.shape[0]
         with torch.no_grad():
-            Cm = _upsample_lastdim(self.c, *_interp(self.c, self.S, self.H, self.W))
-        return Cm.view(B, self.H, self.W, self.S).permute(0, 3, 1, 2)   # as the forward's C: the same bits
+            return upsample_cost(self.c, self.S, self.H, self.W)       # the forward's ops: the same bits
 
 class VolumeRecompute(Recompute):
     "C_feat recomputed from F and its compressed maps (which backward keeps anyway) instead of being stored."
