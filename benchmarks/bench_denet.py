@@ -179,6 +179,17 @@ def main(argv=None):
     if len(precs) > 1 and args.rounds > 1: summary(rounds, precs)
 
 
+def _same_work(out, ph, prec, ref, kind):
+    "A phase's record with the FLOPs of the `ref` precision's run: the same network, and torch's FLOP counter does"
+    " not see the fused oneDNN convolutions of bf16 inference."
+    o = dict(out[(ph, prec)])
+    if prec != ref and (ph, ref) in out:
+        key, t = f'{kind}_gflop', o['train_step_s' if kind == 'train' else 'infer_s']
+        o[key] = out[(ph, ref)][key]
+        o['gflops'] = o[key] / t
+    return o
+
+
 def report(out, args, precs, k):
     "Print one round's figures (and the ratios of the second precision to the first)."
     mm = out.get(('matmul', precs[0]), {}).get('matmul_gflops')
@@ -189,14 +200,14 @@ def report(out, args, precs, k):
     for prec in precs:
         for ph in ('train', 'tiny'):
             if (ph, prec) in out:
-                o = out[(ph, prec)]
+                o = _same_work(out, ph, prec, precs[0], 'train')
                 frac = f", {o['gflops'] / mm:.0%} of fp32 matmul" if mm else ''
                 print(f"[{prec}] {o['preset']} training step {o['size']} S={o['S']} (confnet: {o['confnet']}): "
                       f"{o['train_step_s']:.2f} s (CPU {o['cpu_s']:.2f} s, load {o['load']:.1f}), peak RSS {o['peak_rss_mb']:.0f} MiB "
                       f"({o['peak_rss_mb'] - o['rss_before_mb']:.0f} above model), "
                       f"{o['train_gflop']:.0f} GFLOP -> {o['gflops']:.0f} GFLOP/s{frac}")
         if ('infer', prec) in out:
-            o = out[('infer', prec)]
+            o = _same_work(out, 'infer', prec, precs[0], 'infer')
             frac = f", {o['gflops'] / mm:.0%} of fp32 matmul" if mm else ''
             print(f"[{prec}] paper inference {o['size']} S={o['S']} (eval, no_grad, confnet: {o['confnet']}): "
                   f"{o['infer_s']:.2f} s (CPU {o['cpu_s']:.2f} s, load {o['load']:.1f}), peak RSS {o['peak_rss_mb']:.0f} MiB "

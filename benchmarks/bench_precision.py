@@ -11,8 +11,11 @@ bfloat16 (autocast), and each candidate part of the head (upsampling of the cost
 soft-argmin of Eq. 4) and Confnet in bfloat16 or float32; errors against the float32 forward.
 `bn`: train-mode forward (batch statistics) with every BatchNorm's parameters and statistics in bfloat16
 instead of float32 (the mixed-type kernel), and the running statistics after 20 updates.
+`head192`: the head alone at the paper's S = 192 on synthetic low-resolution costs with one minimum each.
 `losses`: L_value (smooth L1) and the cross-entropy of L_dist / L_ACS evaluated in bfloat16 vs float32 from the
 same inputs (relative error of the loss value and of its gradient with respect to C and D).
+`grads`: the gradient of the pre-training loss of one batch in float32 and in bf16 against float64, with
+BatchNorm in train mode (batch statistics) and in eval mode, at initialisation and for `--denet`.
 Needs a CPU with bfloat16 (AMX or AVX512-BF16); elsewhere bfloat16 is emulated (slow, the same numbers).
 """
 import argparse, copy, statistics, sys, time
@@ -81,6 +84,13 @@ ROWS = [('float32 everywhere (reference)', None),
         ('whole head in bf16 (plain autocast)', (BF, BF, BF))]
 
 
+def _confnet(br, C):
+    "K of the last head: the branch's last Confnet on its input (-log P or C, as the preset says)."
+    from bsdual.confnet import offset_free
+    net = br.confnet[-1] if isinstance(br.confnet, torch.nn.ModuleList) else br.confnet
+    return net(offset_free(C) if getattr(br.cfg, 'confnet_input', 'cost') == 'nll' else C)
+
+
 def _unpad(x, pads):
     from bsdual.data import unpad
     return unpad(x, pads)
@@ -114,11 +124,11 @@ def candidates(model, kind, pairs, cfg):
                     gt, v = s['disp'], s['valid']
                     out3[name].append(float(((_unpad(D, pads)[0] - gt).abs() > 3)[v].float().mean() * 100))
                 C16 = _head(c16, S, H, W, torch.float32, torch.float32, torch.float32)[0]
-                K32 = br.confnet(C32)
+                K32 = _confnet(br, C32)
             with torch.autocast('cpu', dtype=BF):
-                K16 = br.confnet(C16).float()                         # Confnet in bf16 on the policy's C
+                K16 = _confnet(br, C16).float()                         # Confnet in bf16 on the policy's C
             with float32_region('cpu'):
-                K16f = br.confnet(C16)                                # Confnet in float32 on the same C
+                K16f = _confnet(br, C16)                                # Confnet in float32 on the same C
             kerr.append((float((_unpad(K16, pads) - _unpad(K32, pads)).abs().mean()),
                          float((_unpad(K16f, pads) - _unpad(K32, pads)).abs().mean())))
             Ks['fp32'].append(float(K32.mean())); Ks['bf16'].append(float(K16.mean()))
@@ -132,6 +142,28 @@ def candidates(model, kind, pairs, cfg):
         print(f"  {name:46s} {statistics.mean(err[name]):12.4f} {max(err[name]):10.4f} {o:8.3f} {o - base:+11.3f}")
     print(f"  Confnet in bf16 (on the policy's C): mean |dK| {statistics.mean(a for a, _ in kerr):.5f} "
           f"(Confnet float32 on the same C: {statistics.mean(b for _, b in kerr):.5f}); branch picks changed: {kpick} of {len(pairs)}")
+
+
+@torch.no_grad()
+def head192(S=192, H=256, W=320, n=4):
+    "The head alone at the paper's S: synthetic low-res costs with one sharp minimum at a smooth random D."
+    from bsdual.precision import float32_region
+    g = torch.Generator().manual_seed(0)
+    d, h, w = S // 4, H // 4, W // 4
+    err = {name: [] for name, _ in ROWS[1:]}
+    for _ in range(n):
+        Dl = F.interpolate(torch.rand(1, 1, 4, 5, generator=g), size=(h, w), mode='bicubic', align_corners=False)
+        Dl = (Dl.clamp(0, 1) * (d - 2) + 1)[:, 0]                              # [1, h, w] in low-res disparity units
+        s = torch.arange(d, dtype=torch.float32).view(1, d, 1, 1)
+        c = (4.0 * (s - Dl[:, None]).abs() + 0.3 * torch.randn(1, d, h, w, generator=g))[:, None]   # [1, 1, d, h, w]
+        with float32_region('cpu'):
+            D32 = _head(c, S, H, W, torch.float32, torch.float32, torch.float32)[2]
+            cq = c.bfloat16().float()                                          # the trunk delivers a bf16 cost
+            for name, dt in ROWS[1:]:
+                err[name].append(float((_head(cq, S, H, W, *dt)[2] - D32).abs().mean()))
+    print(f"head alone at S={S} ({H}x{W}, {n} synthetic costs with one minimum, D up to {S - 8} px): mean |dD| vs float32 head")
+    for name, _ in ROWS[1:]:
+        print(f"  {name:46s} {statistics.mean(err[name]):.4f} px")
 
 
 def bn_part(model, kind, pairs, cfg, updates=20):
@@ -198,18 +230,18 @@ def losses_part(model, kind, pairs, cfg):
         Dgt, keep = s['disp'][None], gt_valid(s['disp'][None], cfg.max_disp, s['valid'][None])
         Dgt0 = torch.where(keep, Dgt, torch.zeros_like(Dgt))
         for dt in (torch.float32, BF):
-            Dv = D.to(dt).requires_grad_()
+            Dv = D.to(dt).clone().requires_grad_()
             al = value_alpha(Dgt0, keep).to(dt)
             lv = (al * smooth_l1(Dv - Dgt0.to(dt)))[keep].mean()
             lv.backward()
-            Cv = C.to(dt).requires_grad_()
+            Cv = C.to(dt).clone().requires_grad_()
             tgt = unimodal(Dgt0, K, cfg.max_disp).to(dt)
             ce = (-(tgt * torch.log_softmax(-Cv, 1)).sum(1))[keep].mean()
             ce.backward()
-            if dt == torch.float32: ref = (float(lv), float(ce), Dv.grad.float(), Cv.grad.float())
+            if dt == torch.float32: ref = (lv.item(), ce.item(), Dv.grad.float(), Cv.grad.float())
             else:
-                rows['L_value'].append(abs(float(lv) - ref[0]) / abs(ref[0]))
-                rows['CE (L_dist, L_ACS)'].append(abs(float(ce) - ref[1]) / abs(ref[1]))
+                rows['L_value'].append(abs(lv.item() - ref[0]) / abs(ref[0]))
+                rows['CE (L_dist, L_ACS)'].append(abs(ce.item() - ref[1]) / abs(ref[1]))
                 grads['L_value'].append(float((Dv.grad.float() - ref[2]).norm() / ref[2].norm()))
                 grads['CE (L_dist, L_ACS)'].append(float((Cv.grad.float() - ref[3]).norm() / ref[3].norm()))
     for k in rows:
@@ -217,12 +249,47 @@ def losses_part(model, kind, pairs, cfg):
               f"(max {max(rows[k]):.2e}), of its gradient {statistics.mean(grads[k]):.2e}")
 
 
+def grads_part(cfg, denet_path=None):
+    "Gradient of the pre-training loss in float32 and bf16 against float64, train- and eval-mode BatchNorm."
+    from bsdual.denet import DEnet
+    from bsdual.train import supervised_loss
+    from bsdual.datasets import get_dataset
+    from bsdual.data import AugmentedDataset, collate
+    torch.manual_seed(0)
+    net = DEnet(cfg)
+    if denet_path: net.load_state_dict(torch.load(denet_path, weights_only=True, map_location='cpu')['model'])
+    ds = AugmentedDataset(get_dataset('synthetic', split='pretrain', cfg=cfg), cfg, seed=0)
+    def grad(idx, mode, bn_train=True):
+        m, b = copy.deepcopy(net).train(), collate([ds[i] for i in idx])
+        if mode == 'fp64':
+            m = m.double(); b = {k: (v.double() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in b.items()}
+        if not bn_train:
+            for x in m.modules():
+                if isinstance(x, torch.nn.modules.batchnorm._BatchNorm): x.eval()
+        with torch.autocast('cpu', dtype=BF, enabled=mode == 'bf16'):
+            loss, _ = supervised_loss(m(b['left'], b['right']), b, cfg, 'denet')
+        loss.backward()
+        return torch.cat([p.grad.double().flatten() for p in m.parameters()])
+    cos = lambda a, b: float(F.cosine_similarity(a, b, 0))
+    rel = lambda a, b: float((a - b).norm() / b.norm())
+    B = cfg.batch_size
+    what = f"DEnet of {denet_path}" if denet_path else 'DEnet at initialisation'
+    for bn_train in (True, False):
+        ref = grad(range(B), 'fp64', bn_train)
+        g32, g16 = grad(range(B), 'fp32', bn_train), grad(range(B), 'bf16', bn_train)
+        print(f"gradient of the pre-training loss, {what}, BN {'train (batch statistics)' if bn_train else 'eval (running statistics)'}: "
+              f"vs float64, float32 rel. error {rel(g32, ref):.2e} (cos {cos(g32, ref):.4f}), bf16 {rel(g16, ref):.2e} (cos {cos(g16, ref):.4f})")
+    other = grad(range(B, 2 * B), 'fp32')
+    print(f"  for scale: two different batches' float32 gradients, cos {cos(grad(range(B), 'fp32'), other):.3f}")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('--checkpoint', required=True)
     p.add_argument('--threads', type=int, default=2)
     p.add_argument('--limit', type=int, default=None, help='first N test pairs [default: all]')
-    p.add_argument('--parts', default='parity,candidates,bn,losses')
+    p.add_argument('--parts', default='parity,candidates,head192,bn,losses,grads')
+    p.add_argument('--denet', default=None, help='a trained DEnet checkpoint for `grads` (e.g. runs/demo/runs/pretrain/model.pt)')
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     from bsdual.predict import load_checkpoint, build_model
@@ -233,8 +300,12 @@ def main(argv=None):
     parts = a.parts.split(',')
     if 'parity' in parts: part_parity(a.checkpoint, pairs, cfg)
     if 'candidates' in parts: candidates(model, ck['kind'], pairs, cfg)
+    if 'head192' in parts: head192()
     if 'bn' in parts: bn_part(model, ck['kind'], pairs, cfg)
     if 'losses' in parts: losses_part(model, ck['kind'], pairs, cfg)
+    if 'grads' in parts:
+        grads_part(cfg)
+        if a.denet: grads_part(cfg, a.denet)
 
 
 if __name__ == '__main__':

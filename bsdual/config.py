@@ -100,7 +100,8 @@ class Config:
     checkpoint_every: int = _f(500, 'write a checkpoint every N optimiser steps')
     val_every: int = _f(0, 'validate (and log SCU) every N epochs; 0: about 10 times per stage, and always at its end')
     num_workers: int = _f(2, 'DataLoader worker processes')
-    precision: str = _f('auto', 'auto | fp32 | bf16 | fp16: auto = bfloat16 on a CPU with AMX or AVX512-BF16 (detected) and for DEnets with channels_3d >= 16, float32 on other CPUs, bf16 (else fp16) autocast on CUDA (bsdual.precision)')
+    precision: str = _f('auto', 'auto | fp32 | bf16 | fp16 (lesson 91); auto: bfloat16 on a CPU with '
+                        'AMX or AVX512-BF16 (detected), float32 on other CPUs, bf16 (else fp16) on CUDA')
 
     @property
     def feature_channels(self) -> int:
@@ -119,7 +120,8 @@ class Config:
     @classmethod
     def from_dict(cls, d: dict, source: str = 'config dict') -> 'Config':
         "Rebuild a config saved with `to_dict` (e.g. from a checkpoint); unknown keys are errors."
-        vals = {k: parse_value(k, v, source) for k, v in d.items() if k != 'name' and k not in _RETIRED}
+        keep = {k: v for k, v in d.items() if k != 'name' and k not in _RETIRED}
+        vals = {k: parse_value(k, v, source) for k, v in keep.items()}
         return validate(cls(**vals, name=str(d.get('name', 'custom'))), source)
 
     def replace(self, **kw) -> 'Config':
@@ -202,7 +204,7 @@ def validate(c: Config, source: str = 'override') -> Config:
            f"{c.synth_label_domain!r}: choose endoscopic or shapes", source)
     for k in ('beta1', 'beta2', 'reflect_sat', 'reflect_val'): _check(0 <= getattr(c, k) < 1 or k.startswith('reflect') and getattr(c, k) <= 1, k, 'must lie in [0, 1)', source)
     _check(c.lambda_conf >= 0 and c.conf_threshold > 0, 'conf_threshold', 'lambda_conf >= 0 and conf_threshold > 0', source)
-    _check(c.precision in PRECISIONS, 'precision', f'{c.precision!r} is not one of {", ".join(PRECISIONS)}', source)
+    _check(c.precision in PRECISIONS, 'precision', f'{c.precision!r}: choose {", ".join(PRECISIONS)}', source)
     _check(c.arch in ARCHS, 'arch', f"{c.arch!r} is not one of {', '.join(ARCHS)}", source)
     for k in ('input_mean', 'input_std'): _check(len(getattr(c, k)) == 3, k, 'three numbers (R, G, B)', source)
     _check(min(c.input_std) > 0, 'input_std', 'must be > 0', source)

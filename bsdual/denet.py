@@ -13,7 +13,7 @@ from torch.utils.weak import WeakIdKeyDictionary
 from torch.utils.checkpoint import checkpoint
 import contextlib
 from .cost_volume import feature_volume
-from .precision import keep_float32
+from .precision import keep_float32, autocast_dtype, to_float32
 
 # %% auto #0
 __all__ = ['conv_bn3d', 'deconv_bn3d', 'ResBlock3d', 'DisparityAttention', 'AttentionUNet3d', 'CostHead', 'interp_matrix',
@@ -197,10 +197,15 @@ class VolumeRecompute(Recompute):
 
 _LOWRES = WeakIdKeyDictionary()                             # a head's C -> its CostRecompute (while C lives)
 
-@keep_float32                                               # Eqs. 3-4 in float32 under autocast (lesson 91)
+@keep_float32                                     # Eqs. 3-4 in float32 under autocast (lesson 91)
+def _head_float32(c, S: int, H: int, W: int): return _HeadOutputs.apply(c, S, H, W)
+
 def head_outputs(c: torch.Tensor, S: int, H: int, W: int) -> dict:
     "A head's low-resolution cost [B,1,S/4,H/4,W/4] -> {'C': [B,S,H,W], 'P': [B,S,H,W], 'D': [B,H,W]}."
-    C, P, D = _HeadOutputs.apply(c, S, H, W)
+    low = autocast_dtype(c.device.type)
+    C, P, D = _head_float32(c, S, H, W)
+    if low is not None and not torch.is_grad_enabled(): C = C.to(low)   # inference: C feeds Confnet
+    c = to_float32(c)                                        # what the float32 head saw
     if torch.is_grad_enabled() and c.requires_grad: _LOWRES[C] = CostRecompute(c.detach(), S, H, W)
     return {'C': C, 'P': P, 'D': D}
 

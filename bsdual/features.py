@@ -8,6 +8,7 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 from torch.utils.weak import WeakIdKeyDictionary
+from .precision import autocast_dtype
 
 # %% auto #0
 __all__ = ['Recompute', 'register_recompute', 'no_running_stats', 'recompute_activations', 'lean_enabled', 'lean_bn', 'bn_act',
@@ -87,7 +88,7 @@ def _bn_terms(w, b, mean, invstd):
     return alpha, b - mean * alpha
 
 def _affine(x, alpha, beta):
-    "alpha * x + beta with alpha, beta broadcast along the channel axis (dim 1), in x's dtype (BN's mixed-type kernel: float32 math, one rounding)."
+    "alpha * x + beta, alpha and beta along dim 1, in x's dtype (as BN's mixed-type kernel: one rounding)."
     shape = (1, -1) + (1,) * (x.dim() - 2)
     return torch.addcmul(beta.view(shape), x, alpha.view(shape)).to(x.dtype)
 
@@ -130,9 +131,10 @@ def _plain_bn(bn):
 
 def bn_act(x, bn, relu: bool = True, skip=None):
     "act(BN(x) [+ skip]) with ReLU if `relu`; in training with gradients, the lean fused version."
-    mixed = x.dtype in (torch.bfloat16, torch.float16) and bn.weight.dtype == torch.float32   # autocast: float32 BN
-    if (_LEAN[0] and bn.training and torch.is_grad_enabled() and _plain_bn(bn) and (x.dtype == bn.weight.dtype or mixed)
-            and x.numel() >= _LEAN[1]):
+    # under autocast: a bfloat16 / float16 input and BN's float32 weights (the mixed-type kernel)
+    mixed = x.dtype in (torch.bfloat16, torch.float16) and bn.weight.dtype == torch.float32
+    if (_LEAN[0] and bn.training and torch.is_grad_enabled() and _plain_bn(bn)
+            and (x.dtype == bn.weight.dtype or mixed) and x.numel() >= _LEAN[1]):
         sk = None if skip is None else _RECIPES.get(skip, skip.detach())
         recipe = _Recipe(x.detach(), bn.weight.detach(), bn.bias.detach(), relu, sk)
         y = _BNAct.apply(x, bn.weight, bn.bias, skip, bn, relu, recipe)
@@ -154,10 +156,30 @@ def _fold(conv, bn):
     if conv.bias is not None: b = b + conv.bias * scale
     return w, b
 
+_HAS_PW = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, '_convolution_pointwise')
+_POINTWISE = torch.ops.mkldnn._convolution_pointwise if _HAS_PW else None   # conv + fused post-ops
+
+def _fusable(conv, x) -> bool:
+    "bfloat16 autocast inference on a CPU, a plain Conv2d/Conv3d: conv (+ skip) (+ ReLU) in one oneDNN call."
+    return (_POINTWISE is not None and x.device.type == 'cpu'
+            and type(conv) in (nn.Conv2d, nn.Conv3d)
+            and conv.padding_mode == 'zeros' and not isinstance(conv.padding, str)
+            and autocast_dtype('cpu') == torch.bfloat16)
+
+def _fused_conv(conv, x, w, b, skip, relu: bool):
+    "conv(x, w, b) (+ skip) (+ ReLU) in bfloat16, one oneDNN primitive (float32 accumulation, one rounding)."
+    bf = torch.bfloat16
+    geo = (list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups)
+    x, w, b = x.to(bf), w.to(bf), b.to(bf)
+    if skip is None: return _POINTWISE.default(x, w, b, *geo, 'relu' if relu else 'none', [], '')
+    act = 'relu' if relu else None
+    return _POINTWISE.binary(x, skip.to(bf), w, b, *geo, 'add', 1.0, act, [], '')
+
 def conv_bn_act(conv, bn, x, relu: bool = True, skip=None):
     "act(BN(conv(x)) [+ skip]): lean BN+ReLU in training, BN folded into the conv at inference."
     if _LEAN[0] and not bn.training and not torch.is_grad_enabled() and _plain_bn(bn) and bn.track_running_stats:
         w, b = _fold(conv, bn)
+        if _fusable(conv, x): return _fused_conv(conv, x, w, b, skip, relu)     # bf16, CPU: lesson 91
         if isinstance(conv, nn.ConvTranspose3d):
             y = F.conv_transpose3d(x, w, b, conv.stride, conv.padding, conv.output_padding, conv.groups, conv.dilation)
         else:

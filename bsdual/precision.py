@@ -11,15 +11,15 @@ import torch
 from .config import ConfigError, PRECISIONS
 
 # %% auto #0
-__all__ = ['MIN_CHANNELS_3D', 'cpu_bf16_support', 'cpu_has_bf16', 'PrecisionError', 'Precision', 'resolve_precision',
-           'autocast_enabled', 'float32_region', 'to_float32', 'keep_float32']
+__all__ = ['cpu_bf16_support', 'cpu_has_bf16', 'PrecisionError', 'Precision', 'resolve_precision', 'autocast_enabled',
+           'autocast_dtype', 'float32_region', 'to_float32', 'keep_float32']
 
 # %% ../nbs/91_precision.ipynb #faebc1bf
 _DTYPES = {'bf16': torch.bfloat16, 'fp16': torch.float16}
 _LOW = (torch.bfloat16, torch.float16)
 
 def _cpuinfo_flags(path='/proc/cpuinfo') -> set[str]:
-    "The CPU feature flags listed in /proc/cpuinfo (x86 'flags', ARM 'Features'); empty without the file."
+    "The CPU feature flags in /proc/cpuinfo (x86 'flags', ARM 'Features'); empty without the file."
     try: text = Path(path).read_text()
     except OSError: return set()
     for line in text.splitlines():
@@ -29,13 +29,16 @@ def _cpuinfo_flags(path='/proc/cpuinfo') -> set[str]:
 
 @functools.lru_cache(maxsize=None)
 def cpu_bf16_support() -> dict:
-    "Which bfloat16 matrix instructions this CPU has: {'amx_bf16', 'avx512_bf16': bool, 'source': str}."
+    "Which bfloat16 matrix instructions this CPU has: {'amx_bf16', 'avx512_bf16', 'source'}."
     flags = _cpuinfo_flags()
     if flags:
-        return {'amx_bf16': 'amx_bf16' in flags, 'avx512_bf16': 'avx512_bf16' in flags, 'source': '/proc/cpuinfo'}
-    cpu = getattr(torch, 'cpu', None)                  # macOS / Windows: torch's cpuinfo queries (x86)
-    amx, avx = (getattr(cpu, n, None) for n in ('_is_amx_tile_supported', '_is_avx512_bf16_supported'))
-    if amx is None or avx is None: return {'amx_bf16': False, 'avx512_bf16': False, 'source': 'not detectable'}
+        return {'amx_bf16': 'amx_bf16' in flags, 'avx512_bf16': 'avx512_bf16' in flags,
+                'source': '/proc/cpuinfo'}
+    cpu = getattr(torch, 'cpu', None)                  # macOS / Windows: torch's cpuinfo (x86)
+    amx = getattr(cpu, '_is_amx_tile_supported', None)
+    avx = getattr(cpu, '_is_avx512_bf16_supported', None)
+    if amx is None or avx is None:
+        return {'amx_bf16': False, 'avx512_bf16': False, 'source': 'not detectable'}
     return {'amx_bf16': bool(amx()), 'avx512_bf16': bool(avx()), 'source': 'torch.cpu (cpuinfo)'}
 
 def cpu_has_bf16() -> bool:
@@ -65,7 +68,7 @@ class Precision:
 
     @property
     def scaled(self) -> bool:
-        "fp16 needs the gradient scaler (its range is small); bf16 has float32's range and does not."
+        "fp16 needs the gradient scaler (its range is small); bf16 has float32's range."
         return self.name == 'fp16'
 
     def autocast(self):
@@ -79,38 +82,34 @@ class Precision:
 
     def __str__(self): return f'{self.name} on {self.device_type} ({self.why})'
 
-# %% ../nbs/91_precision.ipynb #30641825
-MIN_CHANNELS_3D = 16       # auto on a CPU: bf16 only for 3D networks at least this wide (measured below)
-
+# %% ../nbs/91_precision.ipynb #76081acb
 def _device_type(device) -> str:
     "'cpu', 'cuda', ... from a device, a device string or None (the CPU)."
     return torch.device(device).type if device is not None else 'cpu'
 
-def _cpu(req: str, cfg, emulate: bool, P) -> Precision:
+def _cpu(req: str, emulate: bool, P) -> Precision:
     "The CPU rows of the table."
     s = cpu_bf16_support()
     found = ', '.join(k.upper().replace('_', '-') for k in ('amx_bf16', 'avx512_bf16') if s[k])
     found = f"{found or 'neither AMX-BF16 nor AVX512-BF16'} ({s['source']})"
     if req == 'fp16':
-        raise PrecisionError('--precision fp16: float16 is for CUDA GPUs (with the gradient scaler); on a CPU '
-                             'use bf16 (where it has AMX or AVX512-BF16), fp32 or auto')
+        raise PrecisionError('--precision fp16: float16 is for CUDA GPUs (with the GradScaler); '
+                             'on a CPU use bf16 (where it has AMX or AVX512-BF16), fp32 or auto')
     if not cpu_has_bf16():
         if req == 'auto': return P('fp32', f'CPU has {found}')
         if not emulate:
-            raise PrecisionError(f'--precision bf16: this CPU has {found}, so bfloat16 would be emulated and '
-                                 'slower than float32; use --precision fp32 or auto')
+            raise PrecisionError(f'--precision bf16: this CPU has {found}, so bfloat16 would be '
+                                 'emulated and slower than float32; use --precision fp32 or auto')
         return P('bf16', f'emulated bfloat16: CPU has {found}')
-    if req == 'auto' and cfg is not None and cfg.channels_3d < MIN_CHANNELS_3D:
-        return P('fp32', f'CPU has {found}, but channels_3d={cfg.channels_3d} < {MIN_CHANNELS_3D}: '
-                         'bfloat16 measured slower for so narrow a network')
     return P('bf16', f'CPU has {found}')
 
 def resolve_precision(precision='auto', device=None, dtype=torch.float32, cfg=None,
                       emulate: bool = False) -> Precision:
-    "The precision that `precision` (auto|fp32|bf16|fp16) means on `device` for `dtype` parameters (and `cfg`)."
+    "What `precision` (auto|fp32|bf16|fp16) means on `device` for parameters of `dtype`."
     req = str('auto' if precision is None else precision).strip().lower()
     if req not in PRECISIONS:
-        raise PrecisionError(f'--precision: unknown precision {precision!r} (choose from {", ".join(PRECISIONS)})')
+        raise PrecisionError(f'--precision: unknown precision {precision!r} '
+                             f'(choose from {", ".join(PRECISIONS)})')
     dev = _device_type(device)
     P = lambda name, why: Precision(name, dev, req, why)
     if req == 'fp32': return P('fp32', 'float32 requested')
@@ -119,31 +118,41 @@ def resolve_precision(precision='auto', device=None, dtype=torch.float32, cfg=No
         raise PrecisionError(f'--precision {req}: needs float32 parameters, the model is {dtype}')
     if dev == 'cuda':
         bf = torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-        if req == 'auto': return P('bf16', 'CUDA with bfloat16') if bf else P('fp16', 'CUDA without bfloat16')
-        if req == 'bf16' and not bf: raise PrecisionError('--precision bf16: this GPU has no bfloat16; use fp16 or auto')
+        if req == 'auto': return P('bf16', 'CUDA, bfloat16') if bf else P('fp16', 'CUDA, no bfloat16')
+        if req == 'bf16' and not bf:
+            raise PrecisionError('--precision bf16: this GPU has no bfloat16; use fp16 or auto')
         return P(req, f'{req} requested on CUDA')
-    if dev == 'cpu': return _cpu(req, cfg, emulate, P)
-    if req == 'auto': return P('fp32', f'bsdual lowers the precision on cpu and cuda only, not {dev}')
-    raise PrecisionError(f'--precision {req}: bsdual lowers the precision on cpu and cuda only, not {dev}; '
-                         'use fp32 or auto')
+    if dev == 'cpu': return _cpu(req, emulate, P)
+    if req == 'auto': return P('fp32', f'reduced precision on cpu and cuda only, not {dev}')
+    raise PrecisionError(f'--precision {req}: bsdual lowers the precision on cpu and cuda only, '
+                         f'not {dev}; use fp32 or auto')
 
 # %% ../nbs/91_precision.ipynb #f6414ae0
 def autocast_enabled(device_type: str) -> bool:
     "Whether autocast is on for `device_type` (torch >= 2.4 API, older fallbacks)."
     try: return torch.is_autocast_enabled(device_type)
     except TypeError:
-        return torch.is_autocast_cpu_enabled() if device_type == 'cpu' else torch.is_autocast_enabled()
+        if device_type == 'cpu': return torch.is_autocast_cpu_enabled()
+        return torch.is_autocast_enabled()
+
+def autocast_dtype(device_type: str):
+    "The dtype autocast lowers to on `device_type`, or None when autocast is off there."
+    if not autocast_enabled(device_type): return None
+    try: return torch.get_autocast_dtype(device_type)
+    except (AttributeError, TypeError):
+        if device_type == 'cpu': return torch.get_autocast_cpu_dtype()
+        return torch.get_autocast_gpu_dtype()
 
 def float32_region(device_type: str = 'cpu'):
     "Context: autocast off on `device_type` (the parts kept in float32)."
     return torch.autocast(device_type, enabled=False)
 
 def to_float32(t):
-    "A bfloat16 / float16 tensor as float32; anything else (float32, float64, ints, None) unchanged."
+    "A bfloat16 / float16 tensor as float32; anything else (float64, ints, None...) unchanged."
     return t.float() if torch.is_tensor(t) and t.dtype in _LOW else t
 
 def keep_float32(fn):
-    "Decorator: under autocast, `fn` runs with autocast off and its bf16/fp16 tensor arguments in float32."
+    "Decorator: under autocast, `fn` runs with autocast off and its bf16/fp16 tensors in float32."
     @functools.wraps(fn)
     def run(*args, **kw):
         t = next((a for a in args if torch.is_tensor(a)), None)

@@ -96,10 +96,12 @@ class Predictor:
         self.model = model.to(self.device).eval()
         dt = next(self.model.parameters()).dtype
         # precision None: the preset's key (auto: bfloat16 where the hardware has it; lesson 91)
-        self.precision = resolve_precision(cfg.precision if precision is None else precision, self.device, dt, cfg)
+        prec = cfg.precision if precision is None else precision
+        self.precision = resolve_precision(prec, self.device, dt, cfg)
 
     @classmethod
-    def from_checkpoint(cls, path, device=None, cfg: Config | None = None, precision: str | None = None) -> 'Predictor':
+    def from_checkpoint(cls, path, device=None, cfg: Config | None = None,
+                        precision: str | None = None) -> 'Predictor':
         "Load a checkpoint of any kind (weights_only); `cfg`, if given, must have the same architecture."
         ck, ck_cfg = load_checkpoint(path)
         if cfg is not None: check_preset(path, ck_cfg, cfg)
@@ -299,7 +301,8 @@ def _method(a, cfg: Config | None = None):
     "A Predictor (checkpoint) or a baseline function, from --checkpoint / --method."
     if a.method in (None, 'model'):
         if not a.checkpoint: raise ValueError('give --checkpoint CKPT (or --method sgm|stereo-ucl)')
-        return Predictor.from_checkpoint(a.checkpoint, device=a.device, cfg=cfg, precision=a.precision)
+        return Predictor.from_checkpoint(a.checkpoint, device=a.device, cfg=cfg,
+                                         precision=a.precision)
     if a.checkpoint: raise ValueError(f'--method {a.method} takes no --checkpoint')
     max_disp = a.max_disp or (cfg.max_disp if cfg else 192)
     return baseline(a.method, max_disp)
@@ -324,7 +327,8 @@ def predict_parser() -> argparse.ArgumentParser:
     g.add_argument('--cx', type=float); g.add_argument('--cy', type=float)
     g.add_argument('--no-ply', action='store_true', help='skip the point cloud')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
-    p.add_argument('--precision', choices=PRECISIONS, default=None, help="auto | fp32 | bf16 | fp16 [default: the checkpoint's preset key]")
+    p.add_argument('--precision', choices=PRECISIONS, default=None,
+                   help="auto | fp32 | bf16 | fp16 [default: the checkpoint's preset key]")
     return p
 
 def _predict(argv):
@@ -391,7 +395,8 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument('--arg', action='append', default=[], metavar='KEY=VALUE', help='extra keyword for get_dataset (e.g. fold=1); repeatable')
     p.add_argument('--out', default='eval', help='folder for the JSON and CSV [default: eval]'); p.add_argument('--device', default=None)
     p.add_argument('--limit', type=int, default=None, help='evaluate the first N samples only'); p.add_argument('--quiet', action='store_true')
-    p.add_argument('--precision', choices=PRECISIONS, default=None, help="auto | fp32 | bf16 | fp16 [default: the checkpoint's preset key]")
+    p.add_argument('--precision', choices=PRECISIONS, default=None,
+                   help="auto | fp32 | bf16 | fp16 [default: the checkpoint's preset key]")
     return p
 
 EVAL_SPLIT = {'synthetic': 'test', 'scared': 'test', 'servct': 'test', 'sceneflow': 'test', 'kitti2012': 'train', 'eth3d': 'train', 'middlebury': 'train'}

@@ -30,7 +30,7 @@ __all__ = ['STAGES', 'DATASETS', 'TrainSetupError', 'NonFiniteLossError', 'parse
 # %% ../nbs/10_training.ipynb #40137c57
 STAGES = ('pretrain', 'warmup', 'semi')
 _STAGE_ID = {s: i for i, s in enumerate(STAGES)}
-_BOOKKEEPING = ('checkpoint_every', 'val_every', 'num_workers', 'precision')   # may change on resume
+_BOOKKEEPING = ('checkpoint_every', 'val_every', 'num_workers', 'precision')  # may change on resume
 
 class TrainSetupError(ValueError):
     "A training run that cannot start (bad stages, paths, data, devices or resume state)."
@@ -200,14 +200,14 @@ def _allreduce_sum(t: torch.Tensor, ctx: DistContext) -> torch.Tensor:
 
 # %% ../nbs/10_training.ipynb #d4d0a7e1
 def data_parallel(model: nn.Module, ctx: DistContext):
-    "torch DDP around `model` when several processes run (bucketed all-reduce overlapping backward), else None."
+    "torch DDP around `model` on several processes (bucketed all-reduce overlapping backward), else None."
     if not ctx.enabled: return None
     ids = [ctx.device] if ctx.device.type == 'cuda' else None
-    # BN statistics are synchronised by SyncBatchNorm / DistBatchNorm: no buffer broadcast per forward
+    # BN statistics are synchronised by SyncBatchNorm / DistBatchNorm: no buffer broadcasts
     return nn.parallel.DistributedDataParallel(model, device_ids=ids, broadcast_buffers=False)
 
 def zero_touch(params) -> torch.Tensor:
-    "0 x the sum of every parameter: its gradient is exactly 0 for all of them, so every DDP hook fires."
+    "0 x the sum of every parameter: gradient exactly 0 for each, so that every DDP hook fires."
     return sum(p.sum() for p in params if p.requires_grad) * 0.0
 
 # %% ../nbs/10_training.ipynb #883c2fda
@@ -469,7 +469,7 @@ class Trainer:
         self.ckdir = self.out / 'checkpoints'
         self.progress_bar = progress and ctx.main
         self.precision = resolve_precision(cfg.precision, ctx.device, dtype, cfg)   # lesson 91
-        self.ddp = None                                               # DDP wrapper of the stage's model
+        self.ddp = None                                               # the stage's DDP wrapper
         self.history, self.global_step = [], 0
         self.log = None
 
@@ -484,7 +484,7 @@ class Trainer:
         return model.train()
 
     def make_optim(self, model, total_steps: int):
-        "Adam(beta1, beta2) at cfg.lr, halved every 1/lr_halvings_per_stage of the stage; GradScaler (fp16 only)."
+        "Adam(beta1, beta2) at cfg.lr, halved every 1/lr_halvings_per_stage of the stage; GradScaler."
         opt = torch.optim.Adam(model.parameters(), lr=self.cfg.lr, betas=(self.cfg.beta1, self.cfg.beta2))
         sched = torch.optim.lr_scheduler.LambdaLR(opt, HalvingLR(total_steps, self.cfg.lr_halvings_per_stage))
         scaler = self.precision.grad_scaler()
@@ -543,7 +543,7 @@ class Trainer:
         "One optimiser step's gradients (not yet applied): returns the loss values averaged over processes."
         opt.zero_grad(set_to_none=True)
         if not (self.cfg.aps or self.cfg.acs): unl = []               # no L_self: never run the unlabelled data (BN stats included)
-        net = self.ddp or model                                       # forward through DDP on several processes
+        net = self.ddp or model                                       # DDP on several processes
         lab = self._to(lab)
         with self._sync(not unl):
             with self._autocast():
@@ -621,7 +621,7 @@ class Trainer:
                     self.checkpoint(kind, model, opt, sched, scaler, {'stage': stage, 'stage_done': False, 'epoch': epoch, 'step': k + 1})
             if bar: bar.close()
             if (epoch + 1) % (cfg.val_every or max(1, epochs // 10)) == 0 or epoch + 1 == epochs:   # val_every 0: ~10 times a stage
-                ev = evaluate(model, kind, self.data, cfg, self.ctx)
+                with self._autocast(): ev = evaluate(model, kind, self.data, cfg, self.ctx)
                 rec = {'stage': stage, 'epoch': epoch, 'global_step': self.global_step, **ev}
                 self.history.append(rec)
                 if self.log: self.log.write('epoch', **rec)
@@ -649,7 +649,7 @@ def train(cfg: Config, out, data: str = 'synthetic', root=None, unlabelled_root=
     out = Path(out)
     ctx = setup_distributed(device)
     try:
-        resolve_precision(cfg.precision, ctx.device, dtype, cfg)     # an impossible precision: one clear error
+        resolve_precision(cfg.precision, ctx.device, dtype, cfg)     # impossible: one clear error
         if cfg.batch_size % ctx.world:
             raise TrainSetupError(f'batch_size {cfg.batch_size} is not divisible by the {ctx.world} processes (each takes batch_size / N)')
         run = {'data': data, 'root': None if root is None else str(root), 'unlabelled_root': None if unlabelled_root is None else str(unlabelled_root),
@@ -686,7 +686,8 @@ def _run(cfg, out, rd, run, ctx, stages, init_ck, ck, progress, dtype) -> dict:
     t.log = RunLog(out / 'log.jsonl', ctx.main)
     model, kind, start, stage_ck = None, None, 0, None
     if ck is None:
-        t.log.write('start', config=cfg.to_dict(), run=run, device=str(ctx.device), precision=str(t.precision))
+        t.log.write('start', config=cfg.to_dict(), run=run, device=str(ctx.device),
+                    precision=str(t.precision))
     else:
         p = ck['progress']
         set_rng_state(ck['rng'])

@@ -194,3 +194,47 @@ def test_unused_graph_leaves_nothing_alive():
                 del hs
                 counts.append(alive())
             assert counts[-1] == counts[1], (lean, counts)
+
+
+@pytest.mark.parametrize('recompute', [False, True])
+def test_lean_training_under_bf16_autocast_is_bit_identical_to_plain(recompute):
+    """Under bfloat16 autocast (emulated where the CPU lacks it) the lean layers call BatchNorm's mixed-type
+    kernel and recompute its output with the same float32 arithmetic and one rounding: outputs, every
+    gradient and the running statistics equal plain PyTorch's under the same autocast, bit for bit."""
+    cfg = load_preset('micro', recompute_features=recompute)
+    torch.manual_seed(0)
+    lean_m = Branch(cfg).train()
+    plain_m = Branch(cfg).train()
+    plain_m.load_state_dict(lean_m.state_dict())
+    l, r = _pair(cfg, dtype=torch.float32)
+    with torch.autocast('cpu', dtype=torch.bfloat16):
+        h1, g1, b1 = _grads_and_stats(lean_m, l, r, True)
+        h2, g2, b2 = _grads_and_stats(plain_m, l, r, False)
+    assert h1[0]['D'].dtype == torch.float32                        # the heads run in float32 (lesson 91)
+    for a, b in zip(h1, h2):
+        for k in a: assert torch.equal(a[k], b[k]), k
+    assert g1.keys() == g2.keys() and len(g1) == len(list(lean_m.parameters()))
+    for n in g1: assert torch.equal(g1[n], g2[n]), n
+    for n in b1: assert torch.equal(b1[n], b2[n]), n
+
+
+def test_fused_bf16_inference_matches_unfused():
+    "bf16 inference on a CPU: conv (+ skip) + ReLU as one oneDNN call rounds once instead of three times."
+    if fm._POINTWISE is None: pytest.skip('this torch build has no oneDNN')
+    cfg = load_preset('micro')
+    torch.manual_seed(0)
+    m = Branch(cfg).train()
+    l, r = _pair(cfg, dtype=torch.float32)
+    with torch.no_grad(): m(l, r)                                    # non-trivial running statistics
+    m.eval()
+    with torch.no_grad():
+        ref = m(l, r)[-1]
+        with torch.autocast('cpu', dtype=torch.bfloat16):
+            fused = m(l, r)[-1]
+            pw, fm._POINTWISE = fm._POINTWISE, None
+            try: unfused = m(l, r)[-1]
+            finally: fm._POINTWISE = pw
+    d_fused, d_unfused = (fused['D'] - ref['D']).abs().mean(), (unfused['D'] - ref['D']).abs().mean()
+    assert not torch.equal(fused['D'], unfused['D'])                 # the fused path did run
+    assert d_fused < 0.05 and d_unfused < 0.05                       # untrained micro model, S = 16: seen ~0.02 px
+    assert (fused['K'].float() - ref['K']).abs().mean() < 0.01

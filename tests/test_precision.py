@@ -34,15 +34,14 @@ def test_auto_falls_back_to_fp32_without_the_instructions(no_bf16, tmp_path):
     paper = load_preset('paper')
     assert resolve_precision('auto', 'cpu', cfg=paper).name == 'fp32'
     from bsdual.train import train_main
-    assert train_main(['--out', str(tmp_path / 'r'), *RUN, '--precision', 'auto', '--channels-3d', '16',
-                       '--attention-reduction', '4']) == 0
+    assert train_main(['--out', str(tmp_path / 'r'), *RUN, '--precision', 'auto']) == 0
     assert _start(tmp_path / 'r')['precision'].startswith('fp32 on cpu (CPU has neither AMX-BF16 nor AVX512-BF16')
 
 
-def test_auto_picks_bf16_with_amx_for_a_wide_network_only(has_bf16):
+def test_auto_picks_bf16_with_the_instructions(has_bf16):
     assert resolve_precision('auto', 'cpu', cfg=load_preset('paper')).name == 'bf16'
-    assert resolve_precision('auto', 'cpu', cfg=load_preset('tiny')).name == 'fp32'     # channels_3d 8: slower in bf16
-    assert resolve_precision('auto', 'cpu').name == 'bf16'                             # no preset: the hardware decides
+    assert resolve_precision('auto', 'cpu', cfg=load_preset('tiny')).name == 'bf16'
+    assert resolve_precision('auto', 'cpu', dtype=torch.float64).name == 'fp32'         # float64 checks stay exact
 
 
 def test_forced_fp32_is_the_plain_float32_run(tmp_path, has_bf16):
