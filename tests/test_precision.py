@@ -44,7 +44,7 @@ def test_auto_picks_bf16_with_the_instructions(has_bf16):
     assert resolve_precision('auto', 'cpu', dtype=torch.float64).name == 'fp32'         # float64 checks stay exact
 
 
-def test_forced_fp32_is_the_plain_float32_run(tmp_path, has_bf16):
+def test_fp32_is_forced_on_a_cpu_with_bf16(tmp_path, has_bf16):
     from bsdual.train import train_main
     assert train_main(['--out', str(tmp_path / 'a'), *RUN, '--precision', 'fp32']) == 0
     assert _start(tmp_path / 'a')['precision'] == 'fp32 on cpu (float32 requested)'
