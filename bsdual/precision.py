@@ -116,6 +116,9 @@ def resolve_precision(precision='auto', device=None, dtype=torch.float32, cfg=No
     if dtype != torch.float32:                         # float64 checks stay exact
         if req == 'auto': return P('fp32', f'parameters are {dtype}; autocast lowers float32 only')
         raise PrecisionError(f'--precision {req}: needs float32 parameters, the model is {dtype}')
+    arch = getattr(cfg, 'arch', 'bsdual')
+    if req == 'auto' and arch != 'bsdual':                 # e.g. the authors' network (lesson 17)
+        return P('fp32', f'arch={arch}: its float32 parts have not been measured and chosen')
     if dev == 'cuda':
         bf = torch.cuda.is_available() and torch.cuda.is_bf16_supported()
         if req == 'auto': return P('bf16', 'CUDA, bfloat16') if bf else P('fp16', 'CUDA, no bfloat16')
