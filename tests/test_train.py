@@ -199,3 +199,59 @@ def test_training_mask_is_the_highlight_before_the_brightness_change():
     assert batch['left'].amax() <= 0.8 + 1e-6
     assert torch.equal(loss_mask(batch, cfg), before)
     assert not reflective_mask(batch['left']).any()        # recomputing would lose every highlight
+
+
+def _old_inline_step(t, stage, kind, model, opt, scaler, lab, unl):
+    """Trainer.step as it was written inline before `warmup_step` / `semi_step` (the reference; one process,
+    so DDP's no_sync / zero_touch and the all-reduce of the loss values were no-ops)."""
+    from bsdual.train import supervised_loss, unsupervised_loss
+    opt.zero_grad(set_to_none=True)
+    if not (t.cfg.aps or t.cfg.acs): unl = []
+    to = lambda b: {k: (v.to(t.ctx.device, t.dtype if v.is_floating_point() else None) if torch.is_tensor(v) else v)
+                    for k, v in b.items()}
+    lab = to(lab)
+    with t.precision.autocast():
+        loss, terms = supervised_loss(model(lab['left'], lab['right']), lab, t.cfg, kind)
+    values = [loss.item()]
+    scaler.scale(loss).backward()
+    for ub in unl:
+        ub = to(ub)
+        with t.precision.autocast():
+            ls, st = unsupervised_loss(model(ub['left'], ub['right']), ub, t.cfg)
+        values.append(ls.item())
+        scaler.scale(ls / len(unl)).backward()
+        for k, v in st.items(): terms[k] = terms.get(k, 0.0) + v / len(unl)
+    return {**terms, 'loss': values[0] + (sum(values[1:]) / len(unl) if unl else 0.0)}
+
+
+@pytest.mark.parametrize('stage, kind, over', [
+    ('pretrain', 'denet', {}), ('warmup', 'dual', {}), ('warmup', 'branch', {}),
+    ('semi', 'dual', {'unlabelled_per_labelled': 2}), ('semi', 'dual', {'aps': False, 'acs': False}),
+    ('semi', 'dual', {'precision': 'auto'})])
+def test_step_functions_equal_the_old_inline_step(tmp_path, stage, kind, over):
+    "Trainer.step (now warmup_step / semi_step) gives the old inline step's loss values and gradients, bit for bit."
+    import copy
+    import bsdual.train as T
+    from bsdual.config import load_preset
+    cfg = load_preset('micro', **{'precision': 'fp32', **over})
+    t = T.Trainer(cfg, tmp_path, T.make_data(cfg), {'single': kind == 'branch'}, T.DistContext(), progress=False)
+    torch.manual_seed(0)
+    den = T.build_model('denet', cfg)
+    model = t.prepare(den if kind == 'denet' else T.from_denet(den.state_dict(), cfg, kind == 'branch'))
+    state = copy.deepcopy(model.state_dict())
+    opt, sched, scaler = t.make_optim(model, 10)
+    lab, unl = next(iter(t.batches(stage, t.streams(stage), 0, 1)))
+    assert len(unl) == (cfg.unlabelled_per_labelled if stage == 'semi' else 0)
+    runs = []
+    for step in (_old_inline_step, T.Trainer.step):
+        model.load_state_dict(state)
+        rec = step(t, stage, kind, model, opt, scaler, lab, unl)
+        runs.append((rec, {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None},
+                     copy.deepcopy(model.state_dict())))
+    (r0, g0, s0), (r1, g1, s1) = runs
+    assert r0 == r1
+    assert g0.keys() == g1.keys() and len(g0) > 0
+    assert all(torch.equal(g0[n], g1[n]) for n in g0)
+    assert all(torch.equal(s0[k], s1[k]) for k in s0)                  # BatchNorm statistics too
+    if stage == 'semi' and cfg.aps:
+        assert 'self' in r1 and r1['loss'] > r1['full']
