@@ -51,7 +51,7 @@ def parse_stages(stages, single: bool = False) -> tuple[str, ...]:
     return tuple(s for s in STAGES if s in stages)
 
 class HalvingLR:
-    "lr factor 0.5 ** floor(t * halvings / total) at step t of a stage of `total` steps."
+    "The lr factor `0.5 ** floor(t * halvings / total)` at step t of a stage of `total` steps."
     def __init__(self, total: int, halvings: int = 4):
         self.total, self.halvings = max(1, int(total)), int(halvings)
     def __call__(self, t: int) -> float:
