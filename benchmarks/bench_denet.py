@@ -1,6 +1,6 @@
 """DEnet benchmark on 2 CPU threads: paper-preset training step and inference, and the tiny training step.
 
-Usage: python benchmarks/bench_denet.py [--phases matmul,train,infer,tiny] [--reps 3] [--no-attention]
+Usage: python benchmarks/bench_denet.py [--phases matmul,train,infer,tiny] [--reps 3] [--batch 1|3] [--no-attention]
                                         [--loss sum|mean] [--recompute-features preset|on|off] [--mmap-threshold BYTES]
                                         [--precisions fp32,bf16] [--rounds N]
 
@@ -91,8 +91,9 @@ def phase_matmul(args):
     return {'matmul_gflops': 2 * n ** 3 / t / 1e9}
 
 
-def phase_train(args, preset='paper', H=256, W=256, B=1):
+def phase_train(args, preset='paper', H=256, W=256, B=None):
     cfg, model, with_conf = build(preset, args)
+    B = args.batch if B is None else B                     # 1 (the figures before 2026-12-15) or the preset's 3
     if preset != 'paper': H, W, B = cfg.crop_h, cfg.crop_w, cfg.batch_size
     g = torch.Generator().manual_seed(0)
     l, r = torch.rand(B, 3, H, W, generator=g), torch.rand(B, 3, H, W, generator=g)
@@ -146,6 +147,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('--phases', default='matmul,train,infer,tiny')
     p.add_argument('--reps', type=int, default=3)
+    p.add_argument('--batch', type=int, default=1, help='batch of the paper training step [1; the [paper] preset trains with 3]')
     p.add_argument('--threads', type=int, default=2)
     p.add_argument('--no-attention', action='store_true')
     p.add_argument('--loss', choices=('mean', 'sum'), default='sum')
@@ -167,6 +169,7 @@ def main(argv=None):
         for ph in args.phases.split(','):
             for prec in (precs if ph != 'matmul' else precs[:1]):
                 cmd = [sys.executable, __file__, '--child', ph, '--reps', str(args.reps), '--threads', str(args.threads),
+                       '--batch', str(args.batch),
                        '--loss', args.loss, '--precision', prec]
                 if args.no_attention: cmd.append('--no-attention')
                 cmd += ['--recompute-features', args.recompute_features]

@@ -22,6 +22,7 @@ COMMANDS = {
     'frames':   ('bsdual.owndata', 'frames_main', 'a stereo video as a folder of pairs'),
     'rectify':  ('bsdual.owndata', 'rectify_main', 'rectify pairs with a stereo calibration'),
     'adapt':    ('bsdual.owndata', 'adapt_main', 'label-free adaptation to your pairs/video'),
+    'general':  ('bsdual.general', 'general_main', 'the bundled model: build it, compare it, adaptation study'),
 }
 
 def _usage() -> str:

@@ -94,7 +94,11 @@ class Config:
     synth_test: int = _f(10, 'synthetic test pairs')
     synth_pretrain: int = _f(200, 'labelled synthetic pairs standing in for SceneFlow in pre-training')
     synth_label_domain: str = _f('endoscopic', "domain of the labelled training pairs: 'endoscopic' (the "
-                                 "target's) or 'shapes' (FlyingShapes: labels from another domain only)")
+                                 "target's), 'shapes' (FlyingShapes: labels from another domain only) or "
+                                 "'general' (the mix of synth_pretrain_domain = general)")
+    synth_pretrain_domain: str = _f('shapes', "pre-training pairs: 'shapes' (FlyingShapes, the SceneFlow "
+                                    "stand-in) or 'general' (natural-texture shapes + endoscopic "
+                                    "scenes, bsdual.general)")
     # bookkeeping
     seed: int = _f(0, 'global random seed')
     checkpoint_every: int = _f(500, 'write a checkpoint every N optimiser steps')
@@ -200,8 +204,10 @@ def validate(c: Config, source: str = 'override') -> Config:
     _check(c.confnet_input in ('nll', 'cost'), 'confnet_input', f"{c.confnet_input!r}: choose nll or cost", source)
     _check(c.confnet_init in ('default', 'neutral'), 'confnet_init', f"{c.confnet_init!r}: choose default or neutral", source)
     _check(c.cost_head in ('table1', 'release'), 'cost_head', f"{c.cost_head!r}: choose table1 or release", source)
-    _check(c.synth_label_domain in ('endoscopic', 'shapes'), 'synth_label_domain',
-           f"{c.synth_label_domain!r}: choose endoscopic or shapes", source)
+    _check(c.synth_label_domain in ('endoscopic', 'shapes', 'general'), 'synth_label_domain',
+           f"{c.synth_label_domain!r}: choose endoscopic, shapes or general", source)
+    _check(c.synth_pretrain_domain in ('shapes', 'general'), 'synth_pretrain_domain',
+           f"{c.synth_pretrain_domain!r}: choose shapes or general", source)
     for k in ('beta1', 'beta2', 'reflect_sat', 'reflect_val'): _check(0 <= getattr(c, k) < 1 or k.startswith('reflect') and getattr(c, k) <= 1, k, 'must lie in [0, 1)', source)
     _check(c.lambda_conf >= 0 and c.conf_threshold > 0, 'conf_threshold', 'lambda_conf >= 0 and conf_threshold > 0', source)
     _check(c.precision in PRECISIONS, 'precision', f'{c.precision!r}: choose {", ".join(PRECISIONS)}', source)

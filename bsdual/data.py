@@ -376,6 +376,10 @@ class FlyingShapes(Dataset):
 
     def __len__(self): return self.n
 
+    def texture(self, rng, U, Y, W):
+        "The albedo [3, H, N] of one layer on its surface grid U, Y (subclasses bring other textures)."
+        return _colourful(rng, U, Y, W)
+
     def __getitem__(self, i: int) -> dict:
         "Sample i as a contract dict (GT keys only when labelled)."
         if not -self.n <= i < self.n: raise IndexError(f'FlyingShapes: index {i} out of range for {self.n} samples')
@@ -400,7 +404,7 @@ class FlyingShapes(Dataset):
         for l in layers:                                            # textures only where the layer can be seen
             y0, y1, c0, c1 = l.get('box', (0, H, 0, N))
             tex = np.zeros((3, H, N), np.float32)
-            tex[:, y0:y1, c0:c1] = _colourful(rng, U[y0:y1, c0:c1], Y[y0:y1, c0:c1], W)
+            tex[:, y0:y1, c0:c1] = self.texture(rng, U[y0:y1, c0:c1], Y[y0:y1, c0:c1], W)
             l['L'], l['R'] = tex[:, :, :W * _SS:_SS], tex
         fL, fR, disp, valid, disp_r, valid_r = _compose_layers(layers, W)
         s = dict(left=_t(_sensor(rng, fL, self.noise)), right=_t(_sensor(rng, fR, self.noise)))

@@ -881,6 +881,12 @@ def synthetic_dataset(split: str = 'train', labelled: bool = True, cfg=None, n=N
     if split not in _SYNTH_SEED: raise DatasetError(f"synthetic: unknown split {split!r} ({', '.join(_SYNTH_SEED)})")
     counts = {'train': cfg.synth_labelled if labelled else cfg.synth_unlabelled, 'val': cfg.synth_val, 'test': cfg.synth_test, 'pretrain': cfg.synth_pretrain}
     seed = (cfg.seed if seed is None else seed) * 1000 + 100 * _SYNTH_SEED[split] + (0 if labelled else 50)
+    general = ((split == 'pretrain' and cfg.synth_pretrain_domain == 'general')
+               or (split == 'train' and labelled and cfg.synth_label_domain == 'general'))
+    if general:                                      # natural textures + endoscopic scenes (lesson 19)
+        from bsdual.general import general_dataset
+        return general_dataset(counts[split] if n is None else n, height or cfg.synth_h,
+                               width or cfg.synth_w, cfg.max_disp, seed=seed, labelled=labelled)
     shapes = split == 'pretrain' or (split == 'train' and labelled and cfg.synth_label_domain == 'shapes')
     gen = FlyingShapes if shapes else SyntheticStereo      # 'shapes': labels from another domain only
     return gen(counts[split] if n is None else n, height or cfg.synth_h, width or cfg.synth_w, cfg.max_disp,
