@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
-from .config import Config, ConfigError, load_preset, parse_value
+from .config import Config, ConfigError, PRECISIONS, load_preset, parse_value
 from .data import FlyingShapes, SyntheticStereo, warp_right_to_left, reflective_mask
 from bsdual.datasets import (
     DatasetError,
@@ -1535,7 +1535,8 @@ def adapt(
         held_gt = held  # no disp/: signals only
     dev = device or ('cuda' if torch.cuda.is_available() else 'cpu')
     t0 = time.time()
-    before = label_free_signals(Predictor.from_checkpoint(init, device=dev), held_gt, limit)
+    before = label_free_signals(Predictor.from_checkpoint(init, device=dev, precision=cfg.precision),
+                                held_gt, limit)
     res = train(
         cfg,
         out,
@@ -1550,7 +1551,9 @@ def adapt(
         device=device,
         progress=progress,
     )
-    after = label_free_signals(Predictor.from_checkpoint(res['model'], device=dev), held_gt, limit)
+    after = label_free_signals(
+        Predictor.from_checkpoint(res['model'], device=dev, precision=cfg.precision), held_gt, limit
+    )
     rep = {
         'init': str(init),
         'model': str(res['model']),
@@ -1642,6 +1645,10 @@ def adapt_parser() -> argparse.ArgumentParser:
         '--limit', type=int, default=None, help='report on the first N held-out pairs only'
     )
     p.add_argument('--device', default=None)
+    p.add_argument(
+        '--precision', default=None, choices=PRECISIONS,
+        help="auto | fp32 | bf16 | fp16 (lesson 91) [default: the model's preset key]",
+    )
     p.add_argument('--resume', action='store_true')
     p.add_argument('--no-progress', action='store_true')
     return p
@@ -1681,7 +1688,7 @@ def adapt_main(argv=None) -> int:
             a.stride,
             a.scale,
             a.calib,
-            _overrides(a.set),
+            {**_overrides(a.set), **({'precision': a.precision} if a.precision else {})},
             a.device,
             a.resume,
             not a.no_progress,

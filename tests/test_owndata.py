@@ -584,6 +584,8 @@ def test_adapt_cli_on_a_folder_from_the_default_model(registry, run, tmp_path, c
             3,
             '--epochs',
             1,
+            '--precision',
+            'fp32',
             '--no-progress',
         ],
         capsys,
@@ -605,6 +607,7 @@ def test_adapt_cli_on_a_folder_from_the_default_model(registry, run, tmp_path, c
     assert len(steps) == 4 and all(r['stage'] == 'semi' and 'self' in r for r in steps)
     start = next(r for r in log if r['event'] == 'start')
     assert start['run']['unlabelled_data'] == 'folder' and start['run']['data'] == 'synthetic'
+    assert start['precision'].startswith('fp32')                     # --precision reaches the trainer
     w0 = torch.load(run[1], weights_only=True)['model']
     w1 = torch.load(tmp_path / 'ad/model.pt', weights_only=True)['model']
     assert any(not torch.equal(w0[k], w1[k]) for k in w0)
