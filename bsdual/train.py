@@ -224,7 +224,7 @@ def evaluate(model, kind: str, data: RunData, cfg: Config, ctx: DistContext = No
 
 # %% ../nbs/10_training.ipynb #355f9261
 def _record(losses: dict, terms: dict, ctx: DistContext) -> dict:
-    "A step's log record, averaged over the processes: terms, 'loss' = L_full + mean L_self; or '_bad'."
+    "A step's log record, averaged over processes: terms and 'loss'; or {'_bad': (name, value)}."
     names, keys = list(losses), list(terms)
     vals = _allreduce_mean([losses[n] for n in names] + [terms[k] for k in keys], ctx)
     for n, v in zip(names, vals[:len(names)]):
@@ -240,7 +240,8 @@ class Trainer:
     "Runs the stages of one training run into `out` (see `train`); plumbing from `bsdual.engine`."
     def __init__(self, cfg: Config, out, data: RunData, run: dict, ctx: DistContext,
                  progress: bool = True, dtype=torch.float32):
-        self.cfg, self.out, self.data, self.run, self.ctx, self.dtype = cfg, Path(out), data, run, ctx, dtype
+        self.cfg, self.out, self.data, self.run, self.ctx = cfg, Path(out), data, run, ctx
+        self.dtype = dtype
         self.ckdir = self.out / 'checkpoints'
         self.progress_bar = progress and ctx.main
         self.precision = resolve_precision(cfg.precision, ctx.device, dtype, cfg)   # lesson 91
@@ -249,14 +250,16 @@ class Trainer:
         self.log = None
 
     def prepare(self, model: nn.Module) -> nn.Module:
-        "On the device; on several processes synchronised BatchNorm, rank 0's weights, DDP (lesson 92)."
+        "On the device; with several processes synchronised BN, rank 0's weights, DDP (appx. 92)."
         model, self.ddp = distribute(model, self.ctx, self.dtype)
         return model.train()
 
     def make_optim(self, model, total_steps: int):
-        "Adam(beta1, beta2) at cfg.lr, halved every 1/lr_halvings_per_stage of the stage; GradScaler."
-        opt = torch.optim.Adam(model.parameters(), lr=self.cfg.lr, betas=(self.cfg.beta1, self.cfg.beta2))
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, HalvingLR(total_steps, self.cfg.lr_halvings_per_stage))
+        "Adam(beta1, beta2) at cfg.lr, halved lr_halvings_per_stage times in the stage; GradScaler."
+        c = self.cfg
+        opt = torch.optim.Adam(model.parameters(), lr=c.lr, betas=(c.beta1, c.beta2))
+        halving = HalvingLR(total_steps, c.lr_halvings_per_stage)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, halving)
         return opt, sched, self.precision.grad_scaler()
 
     def steps_per_epoch(self, stage: str) -> int:
@@ -273,7 +276,8 @@ class Trainer:
         lab = self.data.pretrain if stage == 'pretrain' else self.data.labelled
         s = {'lab': (IndexStream(len(lab), cfg.seed, sid, 0, stage), aug(lab, 0))}
         if stage == 'semi':
-            s['unl'] = (IndexStream(len(self.data.unlabelled), cfg.seed, sid, 1, stage), aug(self.data.unlabelled, 1))
+            unl = self.data.unlabelled
+            s['unl'] = (IndexStream(len(unl), cfg.seed, sid, 1, stage), aug(unl, 1))
         return s
 
     def batches(self, stage: str, streams: dict, first: int, last: int):
@@ -284,48 +288,59 @@ class Trainer:
         if stage != 'semi':
             for x in lab: yield x, []
             return
-        unl = iter(load('unl', [streams['unl'][0].take((t * u + j) * B, B) for t in range(first, last) for j in range(u)]))
+        take = streams['unl'][0].take
+        keys = [take((t * u + j) * B, B) for t in range(first, last) for j in range(u)]
+        unl = iter(load('unl', keys))
         for x in lab: yield x, [next(unl) for _ in range(u)]
 
     def step(self, stage, kind, model, opt, scaler, lab, unl) -> dict:
-        "One optimiser step's gradients (not yet applied) by `warmup_step` / `semi_step`; its log record."
+        "One optimiser step's gradients (not yet applied), by `warmup_step` / `semi_step`; its log."
         opt.zero_grad(set_to_none=True)
         net, run = self.ddp or model, StepRunner(self.precision, scaler, self.ddp)
         to = lambda b: to_device(b, self.ctx.device, self.dtype)
-        if stage == 'semi': losses, terms = semi_step(net, to(lab), [to(b) for b in unl], self.cfg, run)
-        else: losses, terms = warmup_step(net, to(lab), self.cfg, kind, run)
+        lab, unl = to(lab), [to(b) for b in unl]
+        if stage == 'semi': losses, terms = semi_step(net, lab, unl, self.cfg, run)
+        else: losses, terms = warmup_step(net, lab, self.cfg, kind, run)
         return _record(losses, terms, self.ctx)
 
-    def checkpoint(self, kind, model, opt, sched, scaler, progress: dict, stage_file: str | None = None):
+    def checkpoint(self, kind, model, opt, sched, scaler, progress: dict, stage_file=None):
         "Write last.pt (and `stage_file`) atomically on process 0, then log it."
         if self.ctx.main:
-            ck = checkpoint_dict(kind, self.cfg, model, opt, sched, scaler, {**progress, 'global_step': self.global_step},
-                                 self.run, self.log.tell(), self.history)
+            p = {**progress, 'global_step': self.global_step}
+            ck = checkpoint_dict(kind, self.cfg, model, opt, sched, scaler, p, self.run,
+                                 self.log.tell(), self.history)
             save_checkpoint(self.ckdir, ck, stage_file)
-            self.log.write('checkpoint', path=str(self.ckdir / 'last.pt'), global_step=self.global_step, **progress)
+            last = str(self.ckdir / 'last.pt')
+            self.log.write('checkpoint', path=last, global_step=self.global_step, **progress)
         barrier(self.ctx)
 
     def _stop(self, rec, stage, epoch, k):
         "Log a non-finite loss and raise NonFiniteLossError (before the optimiser step)."
         name, v = rec['_bad']
         last = self.ckdir / 'last.pt'
-        if self.log: self.log.write('nan', stage=stage, epoch=epoch, step=k, global_step=self.global_step, loss=name, value=str(v))
-        raise NonFiniteLossError(f'non-finite loss {name} = {v} in stage {stage!r}, epoch {epoch}, step {k} '
-                                 f'(global step {self.global_step}); stopped before the optimiser step. '
-                                 + (f'Last good checkpoint: {last}' if last.exists() else 'No checkpoint was written yet.'))
+        g = self.global_step
+        if self.log:
+            self.log.write('nan', stage=stage, epoch=epoch, step=k, global_step=g, loss=name,
+                           value=str(v))
+        raise NonFiniteLossError(f'non-finite loss {name} = {v} in stage {stage!r}, epoch {epoch}, '
+                                 f'step {k} (global step {g}); stopped before the optimiser step. '
+                                 + (f'Last good checkpoint: {last}' if last.exists()
+                                    else 'No checkpoint was written yet.'))
 
     def run_stage(self, stage: str, model: nn.Module, resume_ck: dict | None = None) -> nn.Module:
         "Train `model` through `stage` (from a checkpoint of that stage when `resume_ck` is given)."
         cfg, kind = self.cfg, _kind(stage, self.run['single'])
-        epochs = {'pretrain': cfg.pretrain_epochs, 'warmup': cfg.warmup_epochs, 'semi': cfg.semi_epochs}[stage]
-        spe = self.steps_per_epoch(stage)
+        epochs = {'pretrain': cfg.pretrain_epochs, 'warmup': cfg.warmup_epochs,
+                  'semi': cfg.semi_epochs}[stage]
+        spe, at = self.steps_per_epoch(stage), lambda **p: {'stage': stage, **p}
         opt, sched, scaler = self.make_optim(model, epochs * spe)
         e0, k0 = restore_optim(opt, sched, scaler, resume_ck) if resume_ck is not None else (0, 0)
         streams = self.streams(stage)
         for epoch in range(e0, epochs):
             first = k0 if epoch == e0 else 0
             bar = progress_bar(self.progress_bar, spe, first, f'{stage} {epoch + 1}/{epochs}')
-            for k, (lab, unl) in enumerate(self.batches(stage, streams, epoch * spe + first, (epoch + 1) * spe), start=first):
+            batches = self.batches(stage, streams, epoch * spe + first, (epoch + 1) * spe)
+            for k, (lab, unl) in enumerate(batches, start=first):
                 rec = self.step(stage, kind, model, opt, scaler, lab, unl)
                 if '_bad' in rec:
                     if bar: bar.close()
@@ -333,17 +348,22 @@ class Trainer:
                 lr = opt.param_groups[0]['lr']                      # the lr this step uses
                 scaler.step(opt); scaler.update(); sched.step()
                 self.global_step += 1
-                if self.log: self.log.write('step', stage=stage, epoch=epoch, step=k, global_step=self.global_step, lr=lr, **rec)
+                if self.log:
+                    g = self.global_step
+                    self.log.write('step', **at(epoch=epoch, step=k, global_step=g, lr=lr), **rec)
                 if bar: bar.update(1); bar.set_postfix(loss=f"{rec['loss']:.3f}")
                 if self.global_step % cfg.checkpoint_every == 0:
-                    self.checkpoint(kind, model, opt, sched, scaler, {'stage': stage, 'stage_done': False, 'epoch': epoch, 'step': k + 1})
+                    self.checkpoint(kind, model, opt, sched, scaler,
+                                    at(stage_done=False, epoch=epoch, step=k + 1))
             if bar: bar.close()
-            if (epoch + 1) % (cfg.val_every or max(1, epochs // 10)) == 0 or epoch + 1 == epochs:   # val_every 0: ~10 a stage
+            every = cfg.val_every or max(1, epochs // 10)          # val_every 0: ~10 a stage
+            if (epoch + 1) % every == 0 or epoch + 1 == epochs:
                 with self.precision.autocast(): ev = evaluate(model, kind, self.data, cfg, self.ctx)
                 rec = {'stage': stage, 'epoch': epoch, 'global_step': self.global_step, **ev}
                 self.history.append(rec)
                 if self.log: self.log.write('epoch', **rec)
-        self.checkpoint(kind, model, None, None, None, {'stage': stage, 'stage_done': True, 'epoch': epochs, 'step': 0}, f'{stage}.pt')
+        done = at(stage_done=True, epoch=epochs, step=0)
+        self.checkpoint(kind, model, None, None, None, done, f'{stage}.pt')
         if self.log: self.log.write('stage_end', stage=stage, global_step=self.global_step)
         return model
 
