@@ -10,7 +10,7 @@ from .unimodal import unimodal, log_unimodal
 
 # %% auto #0
 __all__ = ['smooth_l1', 'masked_mean', 'log_prob', 'keep_mask', 'gt_valid', 'conf_label', 'conf_loss', 'value_alpha',
-           'value_loss', 'cross_entropy', 'dist_loss', 'head_weights', 'full_loss', 'aps_loss', 'acs_loss', 'self_loss']
+           'value_loss', 'cross_entropy', 'dist_loss', 'full_loss', 'head_weights', 'aps_loss', 'acs_loss', 'self_loss']
 
 # %% ../nbs/08_losses.ipynb #18548a82
 def smooth_l1(x):
@@ -103,7 +103,29 @@ def dist_loss(logP, Dgt, K, valid, mask=None, stats=None):
     log_t = log_unimodal(_clean_gt(Dgt, keep), K.float(), logP.shape[1])     # [B, S, H, W]
     return _ce_to_target(logP, log_t, keep, stats)
 
-# %% ../nbs/08_losses.ipynb #e83e5c3c
+# %% ../nbs/08_losses.ipynb #ac0574b6
+def full_loss(heads, target, cfg, mask=None):
+    "L_full (Eq. 15) of one branch with deep supervision -> (total, dict of float terms)."
+    Dgt, valid = _target(target)
+    S = heads[-1]['C'].shape[1] if heads else cfg.max_disp
+    keep = gt_valid(Dgt, S, valid, mask)
+    value = conf = dist = _zero(heads)
+    H_dist = 0.0                                                  # weighted entropy of the UG targets
+    for i, wv, wc, wd in head_weights(heads, cfg):
+        h = heads[i]
+        value = value + wv * value_loss(h['D'], Dgt, keep, alpha=cfg.value_alpha)
+        if wc is None: continue                                   # the pre-U-Net head has no K
+        if 'K' not in h: raise ValueError(f"full_loss: heads[{i}] has no 'K' (pass the heads of a bsdual.confnet.Branch, not of a bare DEnet)")
+        conf = conf + wc * conf_loss(h['K'], h['D'], Dgt, keep, threshold=cfg.conf_threshold)
+        if cfg.dist_loss:
+            st = {}
+            dist = dist + wd * dist_loss(log_prob(h['C']), Dgt, h['K'], keep, stats=st)
+            H_dist += wd * st['entropy']
+    total = cfg.lambda_conf * conf + value + dist
+    return total, {'value': value.item(), 'conf': conf.item(), 'dist': dist.item(),
+                   'dist_kl': dist.item() - H_dist, 'full': total.item()}
+
+# %% ../nbs/08_losses.ipynb #bb0fe522
 def _target(target):
     "(Dgt, valid or None) from a batch dict, a (disp, valid) pair or a disparity tensor."
     if isinstance(target, dict):
@@ -127,27 +149,6 @@ def head_weights(heads, cfg):
 def _zero(heads):
     "A constant 0 on the heads' device (the start of a sum of loss terms; attached to no graph)."
     return torch.zeros((), device=heads[-1]['D'].device)
-
-def full_loss(heads, target, cfg, mask=None):
-    "L_full (Eq. 15) of one branch with deep supervision -> (total, dict of float terms)."
-    Dgt, valid = _target(target)
-    S = heads[-1]['C'].shape[1] if heads else cfg.max_disp
-    keep = gt_valid(Dgt, S, valid, mask)
-    value = conf = dist = _zero(heads)
-    H_dist = 0.0                                                  # weighted entropy of the UG targets
-    for i, wv, wc, wd in head_weights(heads, cfg):
-        h = heads[i]
-        value = value + wv * value_loss(h['D'], Dgt, keep, alpha=cfg.value_alpha)
-        if wc is None: continue                                   # the pre-U-Net head has no K
-        if 'K' not in h: raise ValueError(f"full_loss: heads[{i}] has no 'K' (pass the heads of a bsdual.confnet.Branch, not of a bare DEnet)")
-        conf = conf + wc * conf_loss(h['K'], h['D'], Dgt, keep, threshold=cfg.conf_threshold)
-        if cfg.dist_loss:
-            st = {}
-            dist = dist + wd * dist_loss(log_prob(h['C']), Dgt, h['K'], keep, stats=st)
-            H_dist += wd * st['entropy']
-    total = cfg.lambda_conf * conf + value + dist
-    return total, {'value': value.item(), 'conf': conf.item(), 'dist': dist.item(),
-                   'dist_kl': dist.item() - H_dist, 'full': total.item()}
 
 # %% ../nbs/08_losses.ipynb #59f41370
 def _aps_term(D_t, D_s, K_t, keep, adaptive):
