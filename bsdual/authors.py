@@ -289,7 +289,7 @@ def their_key(key: str, names: dict) -> str:
 BRANCHES = {'a': 'branch1', 'b': 'branch2'}                # ours -> theirs
 
 def key_map(model: ReleaseDual) -> dict[str, str]:
-    "Every state-dict key of a `ReleaseDual` -> its key in their 'model' dict (module.branchN.*)."
+    "Every state-dict key of a `ReleaseDual` -> its key in their 'model' dict (under module.branchN.)."
     names = release_names(model.cfg)
     return {k: f'module.{BRANCHES[k[0]]}.' + their_key(k[2:], names) for k in model.state_dict()}
 

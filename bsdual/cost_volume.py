@@ -71,7 +71,7 @@ def gwc_volume(fl: torch.Tensor, fr: torch.Tensor, D: int, groups: int, block: i
 
 # %% ../nbs/04_cost_volume.ipynb #eba00d60
 def feature_volume(fl, fr, gl, gr, D: int, groups: int) -> torch.Tensor:
-    "C_feat = concat(C_concat(gl, gr), C_group(fl, fr)): [B, 2*Cc + G, D, H, W], in channels_last_3d layout."
+    "C_feat = concat(C_concat(gl, gr), C_group(fl, fr)): [B, 2·Cc + G, D, H, W], in channels_last_3d layout."
     band = gwc_band(fl, fr, D, groups)                       # [B, G, H, nb, T, D]
     B, G, H, nb, T, _ = band.shape
     W = fl.shape[-1]

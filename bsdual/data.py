@@ -22,7 +22,7 @@ class DataError(ValueError):
     "Bad input to `bsdual.data`: the message names the argument and the problem."
 
 def stereo_Q(f: float, baseline: float, cx: float, cy: float, doffs: float = 0.0) -> torch.Tensor:
-    "Reprojection matrix Q (float64 [4,4]): [X, Y, Z, W] = Q [x, y, d, 1], depth = f*baseline/(d + doffs)."
+    "Reprojection matrix Q (float64 [4,4]): [X, Y, Z, W] = Q [x, y, d, 1], depth = f·baseline/(d + doffs)."
     return torch.tensor([[1, 0, 0, -cx], [0, 1, 0, -cy], [0, 0, 0, f],
                          [0, 0, 1 / baseline, doffs / baseline]], dtype=torch.float64)
 
@@ -287,7 +287,7 @@ class AugmentedDataset(Dataset):
     def __init__(self, base, cfg, seed: int = 0, asymmetric: bool = False):
         self.base, self.aug, self.seed, self.epoch = base, Augment(cfg, asymmetric), int(seed), 0
     def set_epoch(self, epoch: int):
-        "Select the epoch whose augmentations __getitem__ draws."
+        "Select the epoch whose augmentations `__getitem__` draws."
         self.epoch = int(epoch)
     def __len__(self): return len(self.base)
     def __getitem__(self, i: int) -> dict:

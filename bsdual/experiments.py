@@ -457,7 +457,7 @@ def label_curve_figure(curve: dict, methods=('none', 'both')):
         mu = [curve[str(n)]['methods'][m]['over_seeds']['mae']['mean'] for n in ns]
         sd = [curve[str(n)]['methods'][m]['over_seeds']['mae']['std'] for n in ns]
         x = np.array(ns) * (1 + 0.03 * (j - 0.5))                     # side by side, not on top
-        ax.errorbar(x, mu, yerr=sd, marker='o', capsize=3, label=labels[m])
+        ax.errorbar(x, mu, yerr=sd, marker='o', capsize=3, label=VARIANT_LABELS.get(m, labels[m]))
     ax.set(xscale='log', xticks=ns, xticklabels=[str(n) for n in ns], xlabel='labelled training pairs',
            ylabel='test MAE (px)', title='Label scarcity: mean ± std over seeds')
     ax.legend(fontsize=8); fig.tight_layout()
@@ -500,7 +500,7 @@ def _disp(method, res, data, i, cfg):
 def error_figure(res, data, cfg, methods, index=0):
     "Fig. 6 style: |error| maps of `methods` on one test pair."
     from bsdual.predict import show_error_maps
-    names = _labels(res)
+    names = {**_labels(res), **VARIANT_LABELS}
     return show_error_maps(data['test'][index], {names.get(m, m): _disp(m, res, data, index, cfg) for m in methods})
 
 def confidence_figure(res, data, method='both', index=0):
@@ -519,7 +519,10 @@ def confidence_figure(res, data, method='both', index=0):
     for a, (t, im) in zip(ax, ims): a.imshow(im); a.set_title(t, fontsize=8); a.axis('off')
     fig.tight_layout(); return fig
 
-VARIANT_LABELS = {'none': 'supervised (no L_self)', 'both': 'dual, APS + ACS'}
+VARIANT_LABELS = {'sgm': 'SGM', 'stereo-ucl': 'Stereo-UCL', 'none': 'one supervised branch',
+                  'none-dual': 'two supervised branches, confident pick', 'both': 'BSDual-CNN (APS + ACS)',
+                  'aps': 'BSDual-CNN, APS only', 'acs': 'BSDual-CNN, ACS only', 'uni': 'BSDual-CNN, unidirectional',
+                  'separate': 'one branch, separate learning'}   # figure labels, whatever table a run came from
 
 def curves_figure(out, variants=('none', 'both')):
     "Validation MAE, SCU and branch disagreement per epoch of the semi stage of `variants`."
@@ -568,7 +571,7 @@ def reconstruction_figure(res, data, method='both', index=0, out_ply=None):
 
 # %% ../nbs/15_experiments.ipynb #fadc4bdb
 def write_report(res: dict, out, cfg: Config) -> Path:
-    "The report folder of a results dict: table.md, table.json, figures/*.png, scene.ply."
+    "The report folder of a results dict: table.md, table.json, the PNGs in figures/, scene.ply."
     import matplotlib; matplotlib.use('Agg', force=False)
     import matplotlib.pyplot as plt
     rep = Path(out) / 'report'; (rep / 'figures').mkdir(parents=True, exist_ok=True)

@@ -212,7 +212,7 @@ def read_kitti_calib(path, required=('P0', 'P1', 'P2', 'P3')) -> dict:
     return _require(out, path, required)
 
 def q_matrix(f: float, cx: float, cy: float, baseline: float, doffs: float = 0.0) -> np.ndarray:
-    "The reprojection matrix Q (OpenCV convention) as numpy: Z = f*baseline/(d + doffs); see `bsdual.data.stereo_Q`."
+    "The reprojection matrix Q (OpenCV convention) as numpy: Z = f·baseline/(d + doffs); see `bsdual.data.stereo_Q`."
     return stereo_Q(f, baseline, cx, cy, doffs).numpy()
 
 # %% ../nbs/94_formats.ipynb #18bee4fe

@@ -158,7 +158,7 @@ def _aps_term(D_t, D_s, K_t, keep, adaptive):
     return masked_mean(l, keep)
 
 def aps_loss(D_a, D_b, K_a, K_b, mask=None, adaptive: bool = True, bidirectional: bool = True):
-    "L_APS (Eq. 6): A->B K_a*smoothL1(D_b - D_a) + B->A mirror; teachers detached; mean over unmasked pixels."
+    "L_APS (Eq. 6): A->B K_a·smoothL1(D_b - D_a) + B->A mirror; teachers detached; mean over unmasked pixels."
     _shape('D_b', D_b, 'D_a', D_a)
     if adaptive:
         if K_a is None or (bidirectional and K_b is None): raise ValueError('aps_loss: adaptive APS needs K_a and K_b (or adaptive=False for SPS)')

@@ -21,7 +21,7 @@ def to_numpy(x, dtype=np.float64) -> np.ndarray:
     return np.asarray(x, dtype=dtype)
 
 def disp_to_depth(disp, f: float, baseline: float, doffs: float = 0.0) -> np.ndarray:
-    "Depth Z = f*B/(d + doffs) (units of B); NaN where d + doffs <= 0 or d is not finite."
+    "Depth Z = f·B/(d + doffs) (units of B); NaN where d + doffs <= 0 or d is not finite."
     d = to_numpy(disp) + doffs
     with np.errstate(divide='ignore', invalid='ignore'):
         z = np.where(np.isfinite(d) & (d > 0), f * baseline / np.where(d > 0, d, 1.0), np.nan)
@@ -152,11 +152,12 @@ def colorize_error(err, valid=None, edges=ERROR_EDGES, colors=ERROR_COLORS) -> n
     return rgb
 
 def error_legend(ax, edges=ERROR_EDGES, colors=ERROR_COLORS):
-    "Draw the discrete error scale as a legend on the matplotlib axes `ax`."
+    "Draw the discrete error scale as a legend on `ax`: under an image panel, above axes that show ticks."
     from matplotlib.patches import Patch
+    y = 1.02 if ax.axison else -0.25                              # never over the x tick labels
     lab = [f'< {edges[0]:g}'] + [f'{a:g}-{b:g}' for a, b in zip(edges[:-1], edges[1:])] + [f'> {edges[-1]:g} px']
     ax.legend(handles=[Patch(color=c / 255, label=l) for c, l in zip(colors, lab)], loc='lower left',
-              fontsize=6, ncol=len(lab), frameon=False, bbox_to_anchor=(0, -0.25), handlelength=1)
+              fontsize=6, ncol=len(lab), frameon=False, bbox_to_anchor=(0, y), handlelength=1)
 
 def colorize_disparity(disp, vmax=None, vmin=0.0, cmap='magma') -> np.ndarray:
     "Disparity [H,W] -> uint8 RGB [H,W,3] (bright = near); NaN holes black."

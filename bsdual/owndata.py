@@ -563,7 +563,7 @@ def matched_points(left, right, n_features: int = 1000, ratio: float = 0.75):
 
 
 def vertical_offsets(left, right, n_features: int = 1000, ratio: float = 0.75) -> np.ndarray:
-    "|y_L - y_R| (px) of the matches of `matched_points`."
+    "The vertical offsets |y_L - y_R| (px) of the matches of `matched_points`."
     p1, p2 = matched_points(left, right, n_features, ratio)
     return np.abs(p1[:, 1] - p2[:, 1]).astype(np.float64)
 

@@ -16,14 +16,14 @@ __all__ = ['depth_to_disp', 'q_matrix', 'point_cloud', 'write_ply', 'read_ply', 
 
 # %% ../nbs/13_reconstruction.ipynb #a1056c86
 def depth_to_disp(depth, f: float, baseline: float, doffs: float = 0.0) -> np.ndarray:
-    "Disparity d = f*B/Z - doffs; NaN where Z <= 0 or Z is not finite."
+    "Disparity d = f·B/Z - doffs; NaN where Z <= 0 or Z is not finite."
     z = to_numpy(depth)
     with np.errstate(divide='ignore', invalid='ignore'):
         return np.where(np.isfinite(z) & (z > 0), f * baseline / np.where(z > 0, z, 1.0) - doffs, np.nan)
 
 # %% ../nbs/13_reconstruction.ipynb #939337bc
 def q_matrix(f: float, baseline: float, cx: float, cy: float, doffs: float = 0.0) -> np.ndarray:
-    "OpenCV's disparity-to-depth matrix Q [4,4] for a rectified pair (Z = f*B/(d + doffs)), as numpy."
+    "OpenCV's disparity-to-depth matrix Q [4,4] for a rectified pair (Z = f·B/(d + doffs)), as numpy."
     return stereo_Q(f, baseline, cx, cy, doffs).numpy()      # one builder for the whole package (01_data)
 
 # %% ../nbs/13_reconstruction.ipynb #5f307409
