@@ -260,6 +260,9 @@ def show_sample(sample: dict, result: dict, title: str | None = None, max_disp: 
     fig, ax = plt.subplots(1, len(panels), figsize=(2.8 * len(panels), 2.4), squeeze=False)
     for a, (t, im) in zip(ax[0], panels): a.imshow(im); a.set_title(t, fontsize=8); a.axis('off')
     if has_gt: error_legend(ax[0][3])
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize                          # the disparity scale of GT and prediction
+    fig.colorbar(ScalarMappable(Normalize(0, vmax), 'magma'), ax=ax[0][2 if has_gt else 1], fraction=0.046, label='px')
     fig.suptitle(title or sample.get('name', ''), fontsize=9); fig.tight_layout()
     return fig
 
