@@ -262,7 +262,8 @@ def show_sample(sample: dict, result: dict, title: str | None = None, max_disp: 
     if has_gt: error_legend(ax[0][3])
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize                          # the disparity scale of GT and prediction
-    fig.colorbar(ScalarMappable(Normalize(0, vmax), 'magma'), ax=ax[0][2 if has_gt else 1], fraction=0.046, label='px')
+    fig.colorbar(ScalarMappable(Normalize(0, vmax), 'magma'), ax=ax[0][2 if has_gt else 1],
+                 fraction=0.046, pad=0.03, shrink=0.8, label='px')
     fig.suptitle(title or sample.get('name', ''), fontsize=9); fig.tight_layout()
     return fig
 
