@@ -10,9 +10,11 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 from .config import Config, ConfigError, load_preset
-from .features import ConvBN, Compress, bn_act, init_weights, recompute_activations
+from .features import ConvBN, Compress, init_weights
 from .cost_volume import gwc_volume, concat_volume
-from .denet import conv_bn3d, deconv_bn3d, CostHead, head_outputs, detached_cost
+from .denet import conv_bn3d, deconv_bn3d, CostHead
+from .fast import bn_act, recompute_activations, detached_cost
+from .fast import fused_head_outputs as head_outputs
 from .data import unpad
 from .predict import CheckpointError, ARCH_KEYS
 from .train import TrainSetupError, atomic_save

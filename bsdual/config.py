@@ -60,6 +60,8 @@ class Config:
                                        'inside the network (arch=release: ImageNet)')
     input_std: tuple[float, ...] = _f((1.0, 1.0, 1.0), 'RGB std dividing them (arch=release: ImageNet)')
     recompute_features: bool = _f(False, 'training: recompute the 2D features and C_feat in backward instead of storing them (less memory, slower)')
+    fast: bool = _f(True, 'the fast path of appendix 90 (lean BN+ReLU, recomputation, fused heads in training, '
+                    'BN folded at inference; the same weights and numbers); false: the plain modules of lessons 03-06')
     # deep supervision
     deep_supervision: bool = _f(True, 'supervise every training head (else only the last)')
     value_weights: tuple[float, ...] = _f((0.5, 0.5, 0.7, 1.0), 'L_value weights of the 4 training heads')

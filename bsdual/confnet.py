@@ -6,7 +6,6 @@
 from __future__ import annotations
 import torch
 import torch.nn as nn
-from .features import conv_bn_act, recompute_activations
 
 # %% auto #0
 __all__ = ['Confnet', 'neutral_init', 'offset_free', 'Branch']
@@ -24,10 +23,7 @@ class Confnet(nn.Module):
     def forward(self, C):
         if C.dim() != 4 or C.shape[1] != self.S:
             raise ValueError(f'Confnet: expected a cost volume [B, {self.S}, H, W], got {tuple(C.shape)}')
-        conv_a, bn, _, conv_b = self.net
-        with recompute_activations():                              # lean BN+ReLU (03_features)
-            h = conv_bn_act(conv_a, bn, C)                         # [B, hidden, H, W]
-            return torch.sigmoid(conv_b(h)).squeeze(1)             # [B, H, W]
+        return torch.sigmoid(self.net(C)).squeeze(1)               # [B, H, W]
 
 # %% ../nbs/06_confnet.ipynb #f6d25abc
 def neutral_init(cn: Confnet) -> Confnet:
@@ -42,7 +38,7 @@ def offset_free(C):
     return C + torch.logsumexp(-C, 1, keepdim=True)                # [B, S, H, W]
 
 # %% ../nbs/06_confnet.ipynb #2f467612
-from .denet import DEnet, detached_cost
+from .denet import DEnet
 
 class Branch(nn.Module):
     "DEnet + one Confnet per U-Net head; forward -> DEnet's head dicts, U-Net heads with 'K'."
@@ -58,7 +54,11 @@ class Branch(nn.Module):
     def forward(self, left, right):
         heads = self.denet(left, right)                      # [{'C','P','D'}]: 4 in train(), 1 in eval()
         unet_heads = heads[1:] if len(heads) > 1 else heads  # eval: the last head only
-        fn = offset_free if self.cfg.confnet_input == 'nll' else None
         for h, net in zip(unet_heads, self.confnet[-len(unet_heads):]):
-            h['K'] = net(detached_cost(h['C'], fn))          # Confnet(-log P), detached: [B, H, W]
+            h['K'] = net(self.confnet_input(h['C']))         # Confnet(-log P), detached: [B, H, W]
         return heads
+
+    def confnet_input(self, C):
+        "What a Confnet reads: -log P of the head (or its C), detached from DEnet."
+        C = C.detach()
+        return offset_free(C) if self.cfg.confnet_input == 'nll' else C

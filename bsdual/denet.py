@@ -7,29 +7,26 @@ from __future__ import annotations
 import torch
 from torch import nn
 import torch.nn.functional as F
-from .features import (FeatureExtractor, Compress, init_weights, ConvBN, recompute_activations, no_running_stats,
-                             lean_enabled, Recompute, register_recompute)
-from torch.utils.weak import WeakIdKeyDictionary
-from torch.utils.checkpoint import checkpoint
-import contextlib
+from .features import FeatureExtractor, Compress, init_weights, ConvBN
 from .cost_volume import feature_volume
-from .precision import keep_float32, autocast_dtype, to_float32
+from .precision import keep_float32
 
 # %% auto #0
 __all__ = ['conv_bn3d', 'deconv_bn3d', 'ResBlock3d', 'DisparityAttention', 'AttentionUNet3d', 'CostHead', 'interp_matrix',
-           'upsample_cost', 'disparity_probability', 'disparity_regression', 'CostRecompute', 'VolumeRecompute',
-           'head_outputs', 'MappedRecompute', 'detached_cost', 'DEnet']
+           'upsample_cost', 'disparity_probability', 'disparity_regression', 'head_outputs', 'DEnet', 'last_two_layers',
+           'reset_last_layers']
 
 # %% ../nbs/05_denet.ipynb #2466fc1a
 def conv_bn3d(cin: int, cout: int, stride: int = 1, relu: bool = True) -> ConvBN:
-    "3x3x3 conv3d + BN (+ ReLU): the Table I default for 3D layers (lean in training, folded at inference)."
+    "3x3x3 conv3d + BN (+ ReLU): the Table I default for 3D layers."
     layers = [nn.Conv3d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm3d(cout)]
     if relu: layers.append(nn.ReLU(inplace=True))
     return ConvBN(*layers)
 
-def deconv_bn3d(cin: int, cout: int) -> nn.Sequential:
+def deconv_bn3d(cin: int, cout: int) -> ConvBN:
     "deconv3d* of Table I: stride-2 transposed 3x3x3 conv + BN, no ReLU (doubles D, H, W)."
-    return ConvBN(nn.ConvTranspose3d(cin, cout, 3, 2, 1, output_padding=1, bias=False), nn.BatchNorm3d(cout))
+    return ConvBN(nn.ConvTranspose3d(cin, cout, 3, 2, 1, output_padding=1, bias=False),
+                  nn.BatchNorm3d(cout))
 
 class ResBlock3d(nn.Module):
     "Residual 3D block: two conv3d+BN (ReLU between), identity shortcut, ReLU after the sum."
@@ -38,7 +35,7 @@ class ResBlock3d(nn.Module):
         self.body = nn.Sequential(conv_bn3d(c, c), conv_bn3d(c, c, relu=False))
 
     def forward(self, x):                                    # [B, C, D, H, W]
-        return self.body[1](self.body[0](x), skip=x, relu=True)   # ReLU(BN(conv(.)) + x)
+        return self.body[1](self.body[0](x), skip=x, relu=True)   # ReLU(BN(W2 * h) + x)
 
 # %% ../nbs/05_denet.ipynb #5668e4e2
 class DisparityAttention(nn.Module):
@@ -72,7 +69,7 @@ class AttentionUNet3d(nn.Module):
     def forward(self, x):                                    # (x): [B, C, D, H, W]
         y = self.enc1(x)                                     # (y): [B, 2C, D/2, H/2, W/2]
         z = self.att(self.enc2(y))                           # [B, 4C, D/4, H/4, W/4]
-        y = self.dec2(z, skip=y, relu=True)                  # ReLU(deconv(z) + y): [B, 2C, D/2, H/2, W/2]
+        y = self.dec2(z, skip=y, relu=True)                  # ReLU(deconv(z) + y): [B, 2C, D/2, ...]
         x = self.dec1(y, skip=x, relu=True)                  # ReLU(deconv(y) + x): [B, C, D, H, W]
         return self.out(x)
 
@@ -81,13 +78,15 @@ class CostHead(nn.Module):
     "Cost head conv3d** C -> 1 (Table I; 'release': conv3d+BN+ReLU first): [B,C,D,H,W] -> [B,1,D,H,W]."
     def __init__(self, c: int = 32, kind: str = 'table1'):
         super().__init__()
-        if kind not in ('table1', 'release'): raise ValueError(f'CostHead: kind {kind!r}: table1 or release')
+        if kind not in ('table1', 'release'):
+            raise ValueError(f'CostHead: kind {kind!r}: table1 or release')
         first = [conv_bn3d(c, c)] if kind == 'release' else []
         self.net = nn.Sequential(*first, nn.Conv3d(c, 1, 3, 1, 1, bias=False))
 
     def forward(self, x):
         return self.net(x)
 
+# %% ../nbs/05_denet.ipynb #04e6367f
 def interp_matrix(n_out: int, n_in: int, device=None, dtype=torch.float32) -> torch.Tensor:
     "1D linear interpolation as a matrix [n_out, n_in], matching F.interpolate(align_corners=False)."
     src = ((torch.arange(n_out, dtype=torch.float64) + 0.5) * (n_in / n_out) - 0.5).clamp(min=0)
@@ -99,6 +98,12 @@ def interp_matrix(n_out: int, n_in: int, device=None, dtype=torch.float32) -> to
     A[torch.arange(n_out), i1] += l1
     return A.to(device=device, dtype=dtype)
 
+def upsample_cost(c: torch.Tensor, S: int, H: int, W: int) -> torch.Tensor:
+    "Trilinear upsampling of a head's cost [B, 1, S/4, H/4, W/4] to C [B, S, H, W] (channels_last)."
+    B = c.shape[0]
+    return _upsample_lastdim(c, *_interp(c, S, H, W)).view(B, H, W, S).permute(0, 3, 1, 2)
+
+# %% ../nbs/05_denet.ipynb #ee323cee
 def _interp(c, S, H, W):
     "The three 1D interpolation matrices (disparity, rows, columns) for a [B, 1, d, h, w] cost."
     d, h, w = c.shape[-3:]
@@ -112,195 +117,98 @@ def _upsample_lastdim(c, A_s, A_h, A_w):
     x = A_h @ x                                              # [B, d, H, W]
     return x.reshape(B, d, -1).transpose(1, 2) @ A_s.T       # [B, H*W, S]
 
-def upsample_cost(c: torch.Tensor, S: int, H: int, W: int) -> torch.Tensor:
-    "Trilinear upsampling (align_corners=False) of a head's [B, 1, S/4, H/4, W/4] cost to C [B, S, H, W] (channels_last)."
-    B = c.shape[0]
-    return _upsample_lastdim(c, *_interp(c, S, H, W)).view(B, H, W, S).permute(0, 3, 1, 2)
-
+# %% ../nbs/05_denet.ipynb #086d6da7
 def disparity_probability(C: torch.Tensor) -> torch.Tensor:
     "Eq. 3: P = softmax(-C) over the disparity axis (dim 1) of C [B, S, H, W]."
     return torch.softmax(-C, 1)
 
 def disparity_regression(P: torch.Tensor) -> torch.Tensor:
     "Eq. 4: D = sum_s s * P(s), for P [B, S, H, W] -> D [B, H, W]."
-    B, S, H, W = P.shape
-    s = torch.arange(S, device=P.device, dtype=P.dtype)
-    return torch.matmul(s, P.reshape(B, S, H * W)).view(B, H, W)   # no [B, S, H, W] temporary
+    s = torch.arange(P.shape[1], device=P.device, dtype=P.dtype)
+    return torch.einsum('s,bshw->bhw', s, P)
 
-
+@keep_float32                                  # Eqs. 3-4 stay float32 under autocast (appendix 91)
+def head_outputs(c: torch.Tensor, S: int, H: int, W: int) -> dict:
+    "A head's cost [B,1,S/4,H/4,W/4] -> {'C': [B,S,H,W], 'P': [B,S,H,W] (Eq. 3), 'D': [B,H,W] (Eq. 4)}."
+    C = upsample_cost(c, S, H, W)
+    P = disparity_probability(C)
+    return {'C': C, 'P': P, 'D': disparity_regression(P)}
 
 # %% ../nbs/05_denet.ipynb #0097bbac
-def _probabilities(c, A):
-    "P of Eq. 3 as [B, H*W, S] from a head's low-res cost, in one buffer (as in the forward: the same bits)."
-    Pm = _upsample_lastdim(c, *A).neg_()
-    return torch._softmax(Pm, -1, False, out=Pm)
-
-class _HeadOutputs(torch.autograd.Function):
-    "Low-res cost -> (C, P, D) at full resolution; keeps only the low-res cost, P is recomputed in backward."
-    @staticmethod
-    @torch.amp.custom_fwd(device_type='cuda', cast_inputs=torch.float32)
-    def forward(ctx, c, S, H, W):
-        ctx.set_materialize_grads(False)
-        A = _interp(c, S, H, W)
-        Cm = _upsample_lastdim(c, *A)                        # [B, H*W, S]
-        Pm = Cm.neg()
-        torch._softmax(Pm, -1, False, out=Pm)                # Eq. 3, over disparity, in place
-        s = torch.arange(S, device=c.device, dtype=c.dtype)
-        Dv = Pm @ s                                          # Eq. 4: [B, H*W]
-        B = c.shape[0]
-        C = Cm.view(B, H, W, S).permute(0, 3, 1, 2)          # [B, S, H, W], channels_last
-        P = Pm.view(B, H, W, S).permute(0, 3, 1, 2)
-        ctx.save_for_backward(c, s, *A)                      # 1/64 of C: P is recomputed in backward
-        return C, P, Dv.view(B, H, W)
-
-    @staticmethod
-    @torch.amp.custom_bwd(device_type='cuda')
-    def backward(ctx, gC, gP, gD):
-        c, s, A_s, A_h, A_w = ctx.saved_tensors
-        B, _, d, h, w = c.shape
-        S = A_s.shape[0]
-        Pm = None
-        g = None                                             # dL/dP as [B, H*W, S]
-        if gD is not None: g = gD.reshape(B, -1, 1) * s      # D = sum_s s P(s)
-        if gP is not None:
-            gp = gP.permute(0, 2, 3, 1).reshape(B, -1, S)
-            g = gp.clone() if g is None else g.add_(gp)
-        gc = None                                            # dL/dC as [B, H*W, S]
-        if g is not None:                                    # P = softmax(-C): dC = P * (<P, g> - g)
-            Pm = _probabilities(c, (A_s, A_h, A_w))          # [B, H*W, S]
-            dot = torch.einsum('bns,bns->bn', Pm, g).unsqueeze(-1)   # [B, H*W, 1]
-            gc = g.sub_(dot).mul_(Pm).neg_()
-        if gC is not None:
-            gcc = gC.permute(0, 2, 3, 1).reshape(B, -1, S)
-            gc = gcc.clone() if gc is None else gc.add_(gcc)
-        if gc is None: return None, None, None, None
-        x = (gc @ A_s).transpose(1, 2).reshape(B, d, A_h.shape[0], A_w.shape[0])   # [B, d, H, W]
-        x = A_h.T @ x                                        # [B, d, h, W]
-        return (x @ A_w)[:, None], None, None, None          # [B, 1, d, h, w]
-
-class CostRecompute(Recompute):
-    "C recomputed from its head's low-resolution cost (one upsampling) instead of being stored for backward."
-    __slots__ = ('c', 'S', 'H', 'W')
-    def __init__(self, c, S, H, W): self.c, self.S, self.H, self.W = c, S, H, W
-    def value(self):
-        with torch.no_grad():
-            return upsample_cost(self.c, self.S, self.H, self.W)       # the forward's ops: the same bits
-
-class VolumeRecompute(Recompute):
-    "C_feat recomputed from F and its compressed maps (which backward keeps anyway) instead of being stored."
-    __slots__ = ('f', 'g', 'B', 'D', 'G')
-    def __init__(self, f, g, B, D, G): self.f, self.g, self.B, self.D, self.G = f, g, B, D, G
-    def value(self):
-        f, g, B = self.f, self.g, self.B
-        with torch.no_grad():
-            return feature_volume(f[:B], f[B:], g[:B], g[B:], self.D, self.G)   # the same ops: the same bits
-
-_LOWRES = WeakIdKeyDictionary()                             # a head's C -> its CostRecompute (while C lives)
-
-@keep_float32                                     # Eqs. 3-4 in float32 under autocast (lesson 91)
-def _head_float32(c, S: int, H: int, W: int): return _HeadOutputs.apply(c, S, H, W)
-
-def head_outputs(c: torch.Tensor, S: int, H: int, W: int) -> dict:
-    "A head's low-resolution cost [B,1,S/4,H/4,W/4] -> {'C': [B,S,H,W], 'P': [B,S,H,W], 'D': [B,H,W]}."
-    low = autocast_dtype(c.device.type)
-    C, P, D = _head_float32(c, S, H, W)
-    if low is not None and not torch.is_grad_enabled(): C = C.to(low)   # inference: C feeds Confnet
-    c = to_float32(c)                                        # what the float32 head saw
-    if torch.is_grad_enabled() and c.requires_grad: _LOWRES[C] = CostRecompute(c.detach(), S, H, W)
-    return {'C': C, 'P': P, 'D': D}
-
-class MappedRecompute(Recompute):
-    "fn of another recipe's tensor, recomputed (the forward's ops: the same bits)."
-    __slots__ = ('r', 'fn')
-    def __init__(self, r, fn): self.r, self.fn = r, fn
-    def value(self):
-        with torch.no_grad(): return self.fn(self.r.value())
-
-def detached_cost(C: torch.Tensor, fn=None) -> torch.Tensor:
-    "fn(C.detach()) (or C.detach()), saved for backward by a later layer as a recipe, not as 48 MiB."
-    with torch.no_grad(): Cd = C.detach() if fn is None else fn(C.detach())
-    r = _LOWRES.get(C)
-    if r is None: return Cd
-    return register_recompute(Cd, r if fn is None else MappedRecompute(r, fn))
-
-# %% ../nbs/05_denet.ipynb #6dac5779
 class DEnet(nn.Module):
     "Disparity estimation network of Table I; `forward(left, right)` -> list of head dicts {'C','P','D'}."
     def __init__(self, cfg):
         super().__init__()
-        self.cfg = cfg
-        self.S = cfg.max_disp
-        c3 = cfg.channels_3d
+        self.cfg, self.S = cfg, cfg.max_disp
+        c3, cc = cfg.channels_3d, cfg.concat_channels
         self.features = FeatureExtractor(cfg.stage_channels, cfg.stage_blocks)
-        self.compress = Compress(cfg.feature_channels, cfg.stage_channels[-1], cfg.concat_channels)
-        self.dres0 = nn.Sequential(conv_bn3d(2 * cfg.concat_channels + cfg.groups, c3), conv_bn3d(c3, c3))
+        self.compress = Compress(cfg.feature_channels, cfg.stage_channels[-1], cc)
+        self.dres0 = nn.Sequential(conv_bn3d(2 * cc + cfg.groups, c3), conv_bn3d(c3, c3))
         self.dres1 = ResBlock3d(c3)
         self.unets = nn.ModuleList(AttentionUNet3d(c3, cfg.attention, cfg.attention_reduction)
                                    for _ in range(cfg.n_unets))
         self.heads = nn.ModuleList(CostHead(c3, cfg.cost_head) for _ in range(cfg.n_unets + 1))
         init_weights(self)
 
-    def check_input(self, left, right):
-        "Raise ValueError unless left/right are [B,3,H,W] alike with H, W multiples of 16."
-        if left.dim() != 4 or left.shape[1] != 3 or left.shape != right.shape:
-            raise ValueError(f"DEnet: left and right must be [B, 3, H, W] of one shape, got "
-                             f"{tuple(left.shape)} and {tuple(right.shape)}")
-        H, W = left.shape[-2:]
-        if H % 16 or W % 16:
-            raise ValueError(f"DEnet: image size {H}x{W} is not a multiple of 16; pad it first "
-                             "(bsdual.data.pad_to_multiple; the Predictor does this)")
-
-    def _volume(self, x, B: int):
-        f = self.features(x)                                 # [2B, 320, H/4, W/4], shared weights
-        g = self.compress(f)                                 # [2B, 12, H/4, W/4]
-        v = feature_volume(f[:B], f[B:], g[:B], g[B:], self.S // 4, self.cfg.groups)
-        if v.requires_grad:                                  # the first conv3d saves a recipe, not 48 MiB
-            register_recompute(v, VolumeRecompute(f.detach(), g.detach(), B, self.S // 4, self.cfg.groups))
-        return v
-
-    def _plain_2d(self) -> bool:
-        "True when the 2D part may be recomputed: lean layers on, no autocast, only ordinary BatchNorms."
-        return lean_enabled() and not torch.is_autocast_enabled() and all(
-            type(m) is nn.BatchNorm2d for m in [*self.features.modules(), *self.compress.modules()]
-            if isinstance(m, nn.modules.batchnorm._BatchNorm))
-
     def volume(self, left, right):
-        "C_feat [B, 64, S/4, H/4, W/4] (channels_last_3d) from the two views."
+        "C_feat [B, 64, S/4, H/4, W/4] from the two views, through one shared extractor."
+        B = left.shape[0]
         x = torch.cat([left, right], 0).contiguous(memory_format=torch.channels_last)
-        if self.training and torch.is_grad_enabled() and self.cfg.recompute_features and self._plain_2d():
-            return checkpoint(self._volume, x, left.shape[0], use_reentrant=False,
-                              context_fn=lambda: (contextlib.nullcontext(), no_running_stats()))
-        return self._volume(x, left.shape[0])
+        f = self.features(x)                                 # [2B, 320, H/4, W/4]
+        g = self.compress(f)                                 # [2B, 12, H/4, W/4]
+        return feature_volume(f[:B], f[B:], g[:B], g[B:], self.S // 4, self.cfg.groups)
 
-    def forward(self, left, right):
+    def outputs(self, c, H: int, W: int) -> dict:
+        "One head's cost [B, 1, S/4, H/4, W/4] -> {'C', 'P', 'D'} at full resolution (Eqs. 3-4)."
+        return head_outputs(c, self.S, H, W)
+
+    def forward(self, left, right):                          # [B, 3, H, W] each
         self.check_input(left, right)
-        with recompute_activations():                        # lean BN+ReLU in training (03_features)
-            return self._forward(left, right)
-
-    def _forward(self, left, right):
         H, W = left.shape[-2:]
         x = self.dres1(self.dres0(self.volume(left, right)))  # [B, 32, S/4, H/4, W/4]
-        costs = [self.heads[0](x)] if self.training else []
+        costs = [self.heads[0](x)] if self.training else []   # head 0: before the U-Nets
         for i, unet in enumerate(self.unets):
-            x = unet(x)
+            x = unet(x)                                       # [B, 32, S/4, H/4, W/4]
             if self.training or i == len(self.unets) - 1:
-                costs.append(self.heads[i + 1](x))           # [B, 1, S/4, H/4, W/4]
-        return [head_outputs(c, self.S, H, W) for c in costs]
+                costs.append(self.heads[i + 1](x))            # [B, 1, S/4, H/4, W/4]
+        return [self.outputs(c, H, W) for c in costs]
 
-    def last_two_layers(self) -> tuple:
-        "(conv, its BN) and the final conv3d**: the last U-Net's output layer (Table I) or the head's first."
-        head = self.heads[-1].net
-        first = head[0] if len(head) == 2 else self.unets[-1].out      # release head / Table I
-        return (first[0], first[1]), head[-1]
+# %% ../nbs/05_denet.ipynb #35c41008
+def _check_input(self, left, right):
+    "Raise ValueError unless left/right are [B,3,H,W] alike with H, W multiples of 16."
+    if left.dim() != 4 or left.shape[1] != 3 or left.shape != right.shape:
+        raise ValueError(f"DEnet: left and right must be [B, 3, H, W] of one shape, got "
+                         f"{tuple(left.shape)} and {tuple(right.shape)}")
+    H, W = left.shape[-2:]
+    if H % 16 or W % 16:
+        raise ValueError(f"DEnet: image size {H}x{W} is not a multiple of 16; pad it first "
+                         "(bsdual.data.pad_to_multiple; the Predictor does this)")
 
-    def reset_last_layers(self, seed: int):
-        "Re-initialise the last two conv3d layers (and the BN between them) from `seed` (dual-branch init)."
-        g = torch.Generator().manual_seed(int(seed))
-        (conv_a, bn), conv_b = self.last_two_layers()
-        with torch.no_grad():
-            for conv in (conv_a, conv_b):
-                w = torch.empty(conv.weight.shape)
-                nn.init.kaiming_normal_(w, mode='fan_out', nonlinearity='relu', generator=g)
-                conv.weight.copy_(w)
-            bn.reset_parameters(); bn.reset_running_stats()
-        return self
+DEnet.check_input = _check_input
+
+# %% ../nbs/05_denet.ipynb #6d4bfd98
+def last_two_layers(self) -> tuple:
+    "(conv, its BN) and the final conv3d**: the last U-Net's output layer (Table I) or the head's first."
+    head = self.heads[-1].net
+    first = head[0] if len(head) == 2 else self.unets[-1].out      # release head / Table I
+    return (first[0], first[1]), head[-1]
+
+def reset_last_layers(self, seed: int):
+    "Re-initialise the last two conv3d layers (and the BN between them) from `seed` (dual-branch init)."
+    g = torch.Generator().manual_seed(int(seed))
+    (conv_a, bn), conv_b = self.last_two_layers()
+    with torch.no_grad():
+        for conv in (conv_a, conv_b):
+            w = torch.empty(conv.weight.shape)
+            nn.init.kaiming_normal_(w, mode='fan_out', nonlinearity='relu', generator=g)
+            conv.weight.copy_(w)
+        bn.reset_parameters(); bn.reset_running_stats()
+    return self
+
+DEnet.last_two_layers, DEnet.reset_last_layers = last_two_layers, reset_last_layers
+
+# %% ../nbs/05_denet.ipynb #895c9005
+def _pick(mask, score):
+    "(y, x) of the highest `score` inside `mask` (as Python ints)."
+    i = torch.where(mask, score, torch.tensor(-float('inf'))).flatten().argmax().item()
+    return divmod(i, mask.shape[1])

@@ -7,191 +7,18 @@ from __future__ import annotations
 import torch
 from torch import nn
 import torch.nn.functional as F
-from torch.utils.weak import WeakIdKeyDictionary
-from .precision import autocast_dtype
 
 # %% auto #0
-__all__ = ['Recompute', 'register_recompute', 'no_running_stats', 'recompute_activations', 'lean_enabled', 'lean_bn', 'bn_act',
-           'conv_bn_act', 'ConvBN', 'conv_bn', 'ResBlock2d', 'init_weights', 'FeatureExtractor', 'Compress',
-           'extract_pair']
+__all__ = ['ConvBN', 'conv_bn', 'ResBlock2d', 'init_weights', 'FeatureExtractor', 'Compress', 'extract_pair']
 
 # %% ../nbs/03_features.ipynb #cb8f2b3a
-class Recompute:
-    "A saved tensor that autograd stores as a way to recompute it: `value()` gives the tensor back."
-    def value(self): raise NotImplementedError
-
-def register_recompute(t: torch.Tensor, recipe: Recompute) -> torch.Tensor:
-    "From now on (inside `recompute_activations`), autograd saves `t` as `recipe`; the entry dies with `t`."
-    if _LEAN[0]: _RECIPES[t] = recipe
-    return t
-
-class _Recipe(Recompute):
-    "How to recompute y = act(BN(x) [+ skip]) from the saved BN input x (train-mode batch statistics)."
-    __slots__ = ('x', 'w', 'b', 'relu', 'skip', 'cell', 'versions', 'alpha', 'beta')
-    def __init__(self, x, w, b, relu, skip):
-        self.x, self.w, self.b, self.relu, self.skip = x, w, b, relu, skip
-        self.cell = [None]                                   # the recomputed y, shared with the BN node
-        self.versions = (x._version, w._version, b._version)
-        self.alpha = self.beta = None                        # BN as y = alpha * x + beta, set by the forward
-
-    def value(self):
-        "y, recomputed (BN's own affine form alpha*x + beta: the same bits) and cached until BN's backward."
-        if self.cell[0] is None:
-            if (self.x._version, self.w._version, self.b._version) != self.versions:
-                raise RuntimeError('bsdual: a tensor needed to recompute a BN+ReLU output in backward was '
-                                   'modified in place after the forward pass')
-            with torch.no_grad():
-                y = _affine(self.x, self.alpha, self.beta)
-                if self.skip is not None: y += _unpack(self.skip)
-                if self.relu: y.relu_()
-            self.cell[0] = y
-        return self.cell[0]
-
-_RECIPES = WeakIdKeyDictionary()                            # output tensor -> its _Recipe (while it lives)
-_LEAN = [True, 1 << 18]                                     # on?, and the smallest activation (elements) made lean
-_STATS = [True]                                             # False while a checkpoint recomputes a forward
-
-class no_running_stats:
-    "Context manager: lean BN layers leave their running statistics alone (for a recomputed forward)."
-    def __enter__(self): self.prev, _STATS[0] = _STATS[0], False
-    def __exit__(self, *exc): _STATS[0] = self.prev
-
-def _pack(t):
-    "saved_tensors_hooks pack: a lean BN+ReLU output as its recipe, anything else detached (see below)."
-    r = _RECIPES.get(t) if _LEAN[0] else None
-    return t.detach() if r is None else r    # t itself would tie a saved output to its own graph node
-
-def _unpack(p):
-    return p.value() if isinstance(p, Recompute) else p
-
-def recompute_activations():
-    "Context manager: inside it, autograd saves each lean BN(+add)+ReLU output as a recipe, not a tensor."
-    return torch.autograd.graph.saved_tensors_hooks(_pack, _unpack)
-
-def lean_enabled() -> bool:
-    "Whether the lean BN+ReLU layers (and BN folding) are on (see `lean_bn`)."
-    return _LEAN[0]
-
-class lean_bn:
-    "Context manager: lean BN+ReLU layers and BN folding off (`lean_bn(False)`: plain PyTorch) or on, for activations of at least `min_numel` elements."
-    def __init__(self, enabled: bool = True, min_numel: int | None = None):
-        self.enabled, self.min_numel = bool(enabled), min_numel
-    def __enter__(self):
-        self.prev = list(_LEAN)
-        _LEAN[0] = self.enabled
-        if self.min_numel is not None: _LEAN[1] = int(self.min_numel)
-    def __exit__(self, *exc): _LEAN[:] = self.prev
-
-def _bn_terms(w, b, mean, invstd):
-    "Train-mode BN as an affine map per channel: alpha = w * invstd, beta = b - mean * alpha (as BN's CPU kernel)."
-    alpha = invstd * w
-    return alpha, b - mean * alpha
-
-def _affine(x, alpha, beta):
-    "alpha * x + beta, alpha and beta along dim 1, in x's dtype (as BN's mixed-type kernel: one rounding)."
-    shape = (1, -1) + (1,) * (x.dim() - 2)
-    return torch.addcmul(beta.view(shape), x, alpha.view(shape)).to(x.dtype)
-
-class _BNAct(torch.autograd.Function):
-    "Train-mode BatchNorm (+ skip) (+ ReLU) whose output autograd never stores (see `_Recipe`)."
-    @staticmethod
-    def forward(ctx, x, w, b, skip, bn, relu, recipe):
-        m, track = bn.momentum, bn.track_running_stats and _STATS[0]
-        if track:
-            bn.num_batches_tracked.add_(1)
-            if m is None: m = 1.0 / float(bn.num_batches_tracked)
-        rm, rv = (bn.running_mean, bn.running_var) if track else (None, None)
-        y, mean, invstd = torch.native_batch_norm(x, w, b, rm, rv, True, m or 0.0, bn.eps)
-        if skip is not None: y += skip
-        if relu: y.relu_()
-        recipe.alpha, recipe.beta = _bn_terms(w.detach(), b.detach(), mean, invstd)
-        # everything through save_for_backward: released after this node's backward, as autograd does
-        ctx.save_for_backward(x, w, b, mean, invstd, skip)
-        ctx.eps, ctx.relu, ctx.cell = bn.eps, relu, recipe.cell
-        return y
-
-    @staticmethod
-    def backward(ctx, g):
-        x, w, b, mean, invstd, skip = ctx.saved_tensors       # skip: recomputed if it is a recipe
-        if ctx.relu:
-            y = ctx.cell[0]
-            if y is None:                                    # no consumer cached it: recompute
-                y = _affine(x, *_bn_terms(w, b, mean, invstd))
-                if skip is not None: y += skip
-            g = torch.ops.aten.threshold_backward(g, y, 0)   # ReLU: no gradient where y <= 0
-        ctx.cell[0] = None
-        need = ctx.needs_input_grad
-        gx, gw, gb = torch.ops.aten.native_batch_norm_backward(
-            g, x, w, None, None, mean, invstd, True, ctx.eps, [need[0], need[1], need[2]])
-        return gx, gw, gb, (g if need[3] else None), None, None, None
-
-def _plain_bn(bn):
-    "True for an ordinary BatchNorm1d/2d/3d (not SyncBatchNorm or DistBatchNorm, which keep their own forward)."
-    return type(bn) in (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d) and bn.affine
-
-def bn_act(x, bn, relu: bool = True, skip=None):
-    "act(BN(x) [+ skip]) with ReLU if `relu`; in training with gradients, the lean fused version."
-    # under autocast: a bfloat16 / float16 input and BN's float32 weights (the mixed-type kernel)
-    mixed = x.dtype in (torch.bfloat16, torch.float16) and bn.weight.dtype == torch.float32
-    if (_LEAN[0] and bn.training and torch.is_grad_enabled() and _plain_bn(bn)
-            and (x.dtype == bn.weight.dtype or mixed) and x.numel() >= _LEAN[1]):
-        sk = None if skip is None else _RECIPES.get(skip, skip.detach())
-        recipe = _Recipe(x.detach(), bn.weight.detach(), bn.bias.detach(), relu, sk)
-        y = _BNAct.apply(x, bn.weight, bn.bias, skip, bn, relu, recipe)
-        _RECIPES[y] = recipe
-        return y
-    if not _STATS[0] and bn.training and _plain_bn(bn):      # a recomputed forward: batch statistics only
-        y = F.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias, True, 0.0, bn.eps)  # momentum 0
-    else:
-        y = bn(x)
-    if skip is not None: y = y + skip
-    return F.relu(y, inplace=True) if relu else y
-
-def _fold(conv, bn):
-    "Eval-mode BN folded into the convolution: (weight, bias) with conv(x, weight, bias) = BN(conv(x))."
-    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)            # [cout]
-    shape = [1, -1] if isinstance(conv, nn.modules.conv._ConvTransposeNd) else [-1, 1]
-    w = conv.weight * scale.view(*shape, *[1] * (conv.weight.dim() - 2))
-    b = bn.bias - bn.running_mean * scale
-    if conv.bias is not None: b = b + conv.bias * scale
-    return w, b
-
-_HAS_PW = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, '_convolution_pointwise')
-_POINTWISE = torch.ops.mkldnn._convolution_pointwise if _HAS_PW else None   # conv + fused post-ops
-
-def _fusable(conv, x) -> bool:
-    "bfloat16 autocast inference on a CPU, a plain Conv2d/Conv3d: conv (+ skip) (+ ReLU) in one oneDNN call."
-    return (_POINTWISE is not None and x.device.type == 'cpu'
-            and type(conv) in (nn.Conv2d, nn.Conv3d)
-            and conv.padding_mode == 'zeros' and not isinstance(conv.padding, str)
-            and autocast_dtype('cpu') == torch.bfloat16)
-
-def _fused_conv(conv, x, w, b, skip, relu: bool):
-    "conv(x, w, b) (+ skip) (+ ReLU) in bfloat16, one oneDNN primitive (float32 accumulation, one rounding)."
-    bf = torch.bfloat16
-    geo = (list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups)
-    x, w, b = x.to(bf), w.to(bf), b.to(bf)
-    if skip is None: return _POINTWISE.default(x, w, b, *geo, 'relu' if relu else 'none', [], '')
-    act = 'relu' if relu else None
-    return _POINTWISE.binary(x, skip.to(bf), w, b, *geo, 'add', 1.0, act, [], '')
-
-def conv_bn_act(conv, bn, x, relu: bool = True, skip=None):
-    "act(BN(conv(x)) [+ skip]): lean BN+ReLU in training, BN folded into the conv at inference."
-    if _LEAN[0] and not bn.training and not torch.is_grad_enabled() and _plain_bn(bn) and bn.track_running_stats:
-        w, b = _fold(conv, bn)
-        if _fusable(conv, x): return _fused_conv(conv, x, w, b, skip, relu)     # bf16, CPU: lesson 91
-        if isinstance(conv, nn.ConvTranspose3d):
-            y = F.conv_transpose3d(x, w, b, conv.stride, conv.padding, conv.output_padding, conv.groups, conv.dilation)
-        else:
-            y = conv._conv_forward(x, w, b)
-        if skip is not None: y += skip
-        return y.relu_() if relu else y
-    return bn_act(conv(x), bn, relu, skip)
-
 class ConvBN(nn.Sequential):
-    "conv + BN (+ ReLU) of Table I, as a Sequential (same parameter names) whose forward is `conv_bn_act`."
+    "conv -> BN (-> ReLU) of Table I; `skip` is added after BN, before the ReLU."
     def forward(self, x, skip=None, relu=None):
-        return conv_bn_act(self[0], self[1], x, len(self) > 2 if relu is None else relu, skip)
+        y = self[1](self[0](x))                              # BN(W * x)
+        if skip is not None: y = y + skip                    # + r (a residual sum)
+        if relu is None: relu = len(self) > 2                # the layer's own ReLU, if it has one
+        return F.relu(y) if relu else y
 
 def conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1, relu: bool = True) -> ConvBN:
     "A 2D convolution + BN (+ ReLU), padding k//2 (Table I default)."
@@ -199,7 +26,7 @@ def conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1, relu: bool = True)
     if relu: layers.append(nn.ReLU(inplace=True))
     return ConvBN(*layers)
 
-# %% ../nbs/03_features.ipynb #3f9f0b9a
+# %% ../nbs/03_features.ipynb #25356cb3
 class ResBlock2d(nn.Module):
     "ResNet basic block: two 3x3 conv+BN, identity (or 1x1 conv+BN) shortcut, ReLU after the sum."
     def __init__(self, cin: int, cout: int, stride: int = 1):
@@ -208,11 +35,11 @@ class ResBlock2d(nn.Module):
         self.short = (nn.Identity() if stride == 1 and cin == cout
                       else conv_bn(cin, cout, 1, stride, relu=False))
 
-    def forward(self, x):                                   # [B, cin, H, W]
-        # ReLU(BN(conv(h)) + shortcut), one lean layer: [B, cout, H/stride, W/stride]
-        return self.body[1](self.body[0](x), skip=self.short(x), relu=True)
+    def forward(self, x):                                    # [B, cin, H, W]
+        h = self.body[0](x)                                  # ReLU(BN(W1 * x))
+        return self.body[1](h, skip=self.short(x), relu=True)   # ReLU(BN(W2 * h) + x): [B, cout, H/s, W/s]
 
-# %% ../nbs/03_features.ipynb #dc356a41
+# %% ../nbs/03_features.ipynb #b5ab9508
 def init_weights(module: nn.Module) -> nn.Module:
     "Standard init: Kaiming-normal (fan_out, ReLU) for every conv, BN weight 1 and bias 0."
     for m in module.modules():
@@ -223,6 +50,7 @@ def init_weights(module: nn.Module) -> nn.Module:
             nn.init.ones_(m.weight); nn.init.zeros_(m.bias)
     return module
 
+# %% ../nbs/03_features.ipynb #840fb568
 class FeatureExtractor(nn.Module):
     "ResNet-like extractor of Table I: image [B,3,H,W] -> F [B, feature_channels, H/4, W/4]."
     def __init__(self, stage_channels=(32, 64, 128, 128), stage_blocks=(3, 16, 3, 3)):

@@ -483,8 +483,9 @@ class Trainer:
 
     # ---- model and optimiser
     def prepare(self, model: nn.Module) -> nn.Module:
-        "Move to the device; synchronised BatchNorm and identical weights on every process."
-        model = model.to(self.ctx.device, self.dtype)
+        "Move to the device; the fast path if the preset says so; synchronised BatchNorm, identical weights."
+        from bsdual.fast import use_fast                            # appendix 90: the `fast` key
+        model = use_fast(model.to(self.ctx.device, self.dtype), self.cfg.fast)
         if self.ctx.enabled:
             model = convert_batchnorm(model, self.ctx.device)
             for t in model.state_dict().values(): dist.broadcast(t, 0)   # weights and BN statistics

@@ -1,10 +1,12 @@
-"Tests of the memory-lean training layers (bsdual.features: lean BN+ReLU, BN folding) inside DEnet and Branch."
+"Tests of the fast path (bsdual.fast, appendix 90: lean BN+ReLU, recomputation, BN folding) against the plain modules."
 import gc
 
 import pytest
 import torch
 
-import bsdual.features as fm
+import bsdual.fast as fm
+from bsdual.fast import use_fast
+from bsdual.features import conv_bn
 from bsdual.config import load_preset
 from bsdual.confnet import Branch
 from bsdual.denet import DEnet
@@ -46,12 +48,12 @@ def _grads_and_stats(model, l, r, lean: bool):
 def test_lean_training_matches_plain_pytorch(recompute):
     cfg = load_preset('micro', recompute_features=recompute)
     torch.manual_seed(0)
-    lean_m = Branch(cfg).double().train()
-    plain_m = Branch(cfg).double().train()
+    lean_m = use_fast(Branch(cfg).double().train())
+    plain_m = Branch(cfg).double().train()                       # the plain modules of lessons 03-06
     plain_m.load_state_dict(lean_m.state_dict())
     l, r = _pair(cfg)
     h1, g1, b1 = _grads_and_stats(lean_m, l, r, True)
-    h2, g2, b2 = _grads_and_stats(plain_m, l, r, False)
+    h2, g2, b2 = _grads_and_stats(plain_m, l, r, True)
     for a, b in zip(h1, h2):
         for k in a:
             assert torch.allclose(a[k], b[k], rtol=1e-10, atol=1e-12), k
@@ -64,8 +66,8 @@ def test_lean_training_matches_plain_pytorch(recompute):
 
 def test_recompute_features_gives_the_same_numbers():
     torch.manual_seed(0)
-    a = DEnet(load_preset('micro', recompute_features=False)).double().train()
-    b = DEnet(load_preset('micro', recompute_features=True)).double().train()
+    a = use_fast(DEnet(load_preset('micro', recompute_features=False)).double().train())
+    b = use_fast(DEnet(load_preset('micro', recompute_features=True)).double().train())
     b.load_state_dict(a.state_dict())
     l, r = _pair(a.cfg)
     ha, ga, sa = _grads_and_stats(a, l, r, True)
@@ -79,7 +81,7 @@ def test_retain_graph_and_repeated_grads():
     "Several autograd.grad calls on one graph (as the gradient-routing tests do) see the same recomputed values."
     cfg = load_preset('micro')
     torch.manual_seed(0)
-    m = Branch(cfg).double().train()
+    m = use_fast(Branch(cfg).double().train())
     l, r = _pair(cfg)
     heads = m(l, r)
     loss = _loss(heads)
@@ -94,7 +96,7 @@ def test_retain_graph_and_repeated_grads():
 def test_no_recipe_outlives_its_graph():
     cfg = load_preset('micro')
     torch.manual_seed(0)
-    m = Branch(cfg).train()
+    m = use_fast(Branch(cfg).train())
     opt = torch.optim.Adam(m.parameters(), 1e-3)
     l, r = _pair(cfg, dtype=torch.float32)
     for _ in range(3):
@@ -114,7 +116,7 @@ def test_training_memory_does_not_grow():
         with open('/proc/self/statm') as f: return int(f.read().split()[1]) * 4096 / 2**20
     cfg = load_preset('micro')
     torch.manual_seed(0)
-    m = Branch(cfg).train()
+    m = use_fast(Branch(cfg).train())
     opt = torch.optim.Adam(m.parameters(), 1e-3)
     l, r = _pair(cfg, B=4, dtype=torch.float32)
     def step():
@@ -129,20 +131,23 @@ def test_training_memory_does_not_grow():
 def test_eval_folding_matches_unfolded():
     cfg = load_preset('micro')
     torch.manual_seed(0)
-    m = Branch(cfg).double()
+    m = use_fast(Branch(cfg).double())
     l, r = _pair(cfg)
     m.train()
     with torch.no_grad(): m(l, r)                      # non-trivial running statistics
     m.eval()
     with torch.no_grad():
         folded = m(l, r)[-1]
-        with fm.lean_bn(False): plain = m(l, r)[-1]
+        with fm.lean_bn(False): unfolded = m(l, r)[-1]
+        plain = use_fast(m, False)(l, r)[-1]           # the plain modules
+    for k in ('C', 'P', 'D', 'K'):
+        assert torch.allclose(folded[k], unfolded[k], rtol=1e-9, atol=1e-10), k
     for k in ('C', 'P', 'D', 'K'):
         assert torch.allclose(folded[k], plain[k], rtol=1e-9, atol=1e-10), k
 
 
 def test_inplace_change_after_forward_is_an_error():
-    cb = fm.conv_bn(3, 4)
+    cb = use_fast(conv_bn(3, 4))
     x = torch.randn(2, 3, 8, 8, requires_grad=True)
     with fm.recompute_activations():
         h = cb[0](x)
@@ -157,21 +162,21 @@ def test_eval_folding_float32_paper_layout():
     "Folded BN in float32 with channels_last volumes (the inference path) agrees with unfolded BN."
     cfg = load_preset('tiny')
     torch.manual_seed(0)
-    m = DEnet(cfg)
+    m = use_fast(DEnet(cfg))
     l, r = _pair(cfg, B=1, dtype=torch.float32)
     m.train()
     with torch.no_grad(): m(l, r)
     m.eval()
     with torch.no_grad():
         folded = m(l, r)[-1]
-        with fm.lean_bn(False): plain = m(l, r)[-1]
+        plain = use_fast(m, False)(l, r)[-1]
     assert (folded['D'] - plain['D']).abs().max() < 1e-3
     assert torch.allclose(folded['P'], plain['P'], atol=1e-5)
 
 
 def test_small_activations_take_the_plain_path():
     with fm.lean_bn(True, min_numel=1 << 18):
-        cb = fm.conv_bn(3, 4)
+        cb = use_fast(conv_bn(3, 4))
         y = cb(torch.randn(1, 3, 8, 8, requires_grad=True))
         assert y not in fm._RECIPES
         y = cb(torch.randn(1, 3, 256, 256, requires_grad=True))
@@ -181,7 +186,7 @@ def test_small_activations_take_the_plain_path():
 def test_unused_graph_leaves_nothing_alive():
     "An unlabelled step uses K detached: its never-backpropagated Confnet graphs must be freed."
     cfg = load_preset('micro')
-    br = Branch(cfg).train()
+    br = use_fast(Branch(cfg).train())
     def alive():
         gc.collect()
         return sum(1 for o in gc.get_objects() if torch.is_tensor(o))
@@ -203,8 +208,8 @@ def test_lean_training_under_bf16_autocast_is_bit_identical_to_plain(recompute):
     gradient and the running statistics equal plain PyTorch's under the same autocast, bit for bit."""
     cfg = load_preset('micro', recompute_features=recompute)
     torch.manual_seed(0)
-    lean_m = Branch(cfg).train()
-    plain_m = Branch(cfg).train()
+    lean_m = use_fast(Branch(cfg).train())
+    plain_m = use_fast(Branch(cfg).train())             # lean_bn(False) below: BatchNorm's own forward
     plain_m.load_state_dict(lean_m.state_dict())
     l, r = _pair(cfg, dtype=torch.float32)
     with torch.autocast('cpu', dtype=torch.bfloat16):
@@ -223,7 +228,7 @@ def test_fused_bf16_inference_matches_unfused():
     if fm._POINTWISE is None: pytest.skip('this torch build has no oneDNN')
     cfg = load_preset('micro')
     torch.manual_seed(0)
-    m = Branch(cfg).train()
+    m = use_fast(Branch(cfg).train())
     l, r = _pair(cfg, dtype=torch.float32)
     with torch.no_grad(): m(l, r)                                    # non-trivial running statistics
     m.eval()
@@ -238,3 +243,19 @@ def test_fused_bf16_inference_matches_unfused():
     assert not torch.equal(fused['D'], unfused['D'])                 # the fused path did run
     assert d_fused < 0.05 and d_unfused < 0.05                       # untrained micro model, S = 16: seen ~0.02 px
     assert (fused['K'].float() - ref['K']).abs().mean() < 0.01
+
+
+def test_plain_modules_under_bf16_autocast_stay_close_to_the_fast_path():
+    "The plain lesson modules under bfloat16 autocast: float32 heads (keep_float32), D close to the fast path's."
+    cfg = load_preset('micro')
+    torch.manual_seed(0)
+    plain_m = Branch(cfg).train()
+    fast_m = use_fast(Branch(cfg).train())
+    fast_m.load_state_dict(plain_m.state_dict())
+    l, r = _pair(cfg, dtype=torch.float32)
+    with torch.autocast('cpu', dtype=torch.bfloat16):
+        h1, g1, _ = _grads_and_stats(fast_m, l, r, True)
+        h2, g2, _ = _grads_and_stats(plain_m, l, r, True)
+    assert h2[0]['D'].dtype == h2[0]['P'].dtype == torch.float32
+    assert (h1[-1]['D'] - h2[-1]['D']).abs().max() < 0.05              # bf16 round-off, S = 16
+    assert g1.keys() == g2.keys()
