@@ -2,6 +2,7 @@
 
 Usage: python benchmarks/bench_denet.py [--phases matmul,train,infer,tiny] [--reps 3] [--no-attention]
                                         [--loss sum|mean] [--recompute-features preset|on|off] [--mmap-threshold BYTES]
+                                        [--fast preset|on|off]
                                         [--precisions fp32,bf16] [--rounds N]
 
 `--precisions fp32,bf16` runs every phase at each precision (`bsdual.precision`: bf16 = autocast with the heads
@@ -21,7 +22,8 @@ The stand-in is the plain sum of every output (`--loss sum`, the default: its gr
 broadcasts, so the figure is the network's own memory) or the sum of their means (`--loss mean`, the
 default before 2026-12-14: each mean's backward materialises a full-size gradient, 8 x 48 MiB at the paper
 size, that no paper loss produces). `--recompute-features on|off` overrides the preset key of that name
-(on in the paper presets).
+(on in the paper presets). `--fast on|off` overrides the preset key `fast` (on in every preset): the fast
+path of `bsdual.fast` (appendix 90) or the plain modules of the lessons, the same weights.
 `--mmap-threshold N` runs the phases with glibc's MALLOC_MMAP_THRESHOLD_=N (blocks >= N bytes are
 mmapped and returned to the OS when freed; without it glibc raises the threshold dynamically up to
 32 MiB and freed 25 MiB volumes stay in the heap, fragmenting it: peak RSS > peak live memory).
@@ -57,14 +59,16 @@ def build(preset, args):
     over = {'precision': args.precision}
     if args.no_attention: over['attention'] = False
     if args.recompute_features != 'preset': over['recompute_features'] = args.recompute_features == 'on'
+    if args.fast != 'preset': over['fast'] = args.fast == 'on'
     cfg = load_preset(preset, **over)
     torch.manual_seed(0)
+    from bsdual.fast import use_fast                     # the preset's `fast` key, as train and predict do
     try:
         from bsdual.confnet import Branch
-        return cfg, Branch(cfg), True
+        return cfg, use_fast(Branch(cfg), cfg.fast), True
     except ImportError:
         from bsdual.denet import DEnet
-        return cfg, DEnet(cfg), False
+        return cfg, use_fast(DEnet(cfg), cfg.fast), False
 
 
 def autocast(cfg):
@@ -150,6 +154,8 @@ def main(argv=None):
     p.add_argument('--no-attention', action='store_true')
     p.add_argument('--loss', choices=('mean', 'sum'), default='sum')
     p.add_argument('--recompute-features', choices=('preset', 'on', 'off'), default='preset')
+    p.add_argument('--fast', choices=('preset', 'on', 'off'), default='preset',
+                   help='the fast path of bsdual.fast (preset key `fast`, on in every preset) or the plain modules')
     p.add_argument('--mmap-threshold', type=int, default=0)
     p.add_argument('--precisions', default='fp32', help='comma list of fp32|bf16|auto, each phase at each [default: fp32]')
     p.add_argument('--rounds', type=int, default=1, help='repeat every phase and precision this many times, in turn')
@@ -169,7 +175,7 @@ def main(argv=None):
                 cmd = [sys.executable, __file__, '--child', ph, '--reps', str(args.reps), '--threads', str(args.threads),
                        '--loss', args.loss, '--precision', prec]
                 if args.no_attention: cmd.append('--no-attention')
-                cmd += ['--recompute-features', args.recompute_features]
+                cmd += ['--recompute-features', args.recompute_features, '--fast', args.fast]
                 env = dict(os.environ, **({'MALLOC_MMAP_THRESHOLD_': str(args.mmap_threshold)} if args.mmap_threshold else {}))
                 res = subprocess.run(cmd, capture_output=True, text=True, env=env)
                 if res.returncode: sys.exit(f"phase {ph} ({prec}) failed:\n{res.stderr}")
@@ -194,7 +200,7 @@ def report(out, args, precs, k):
     "Print one round's figures (and the ratios of the second precision to the first)."
     mm = out.get(('matmul', precs[0]), {}).get('matmul_gflops')
     print(f"[round {k + 1}] torch {torch.__version__}, {args.threads} threads, attention={'off' if args.no_attention else 'on'}, "
-          f"best of {args.reps} after 1 warm-up, loss={args.loss}, recompute_features={args.recompute_features}, "
+          f"best of {args.reps} after 1 warm-up, loss={args.loss}, recompute_features={args.recompute_features}, fast={args.fast}, "
           f"MALLOC_MMAP_THRESHOLD_={args.mmap_threshold or 'glibc default'}, load average at end {os.getloadavg()[0]:.1f}")
     if mm: print(f"fp32 matmul 4096^2: {mm:.0f} GFLOP/s")
     for prec in precs:

@@ -256,7 +256,8 @@ def grads_part(cfg, denet_path=None):
     from bsdual.datasets import get_dataset
     from bsdual.data import AugmentedDataset, collate
     torch.manual_seed(0)
-    net = DEnet(cfg)
+    from bsdual.fast import use_fast
+    net = use_fast(DEnet(cfg), cfg.fast)                  # the preset's path, as the trainer runs it
     if denet_path: net.load_state_dict(torch.load(denet_path, weights_only=True, map_location='cpu')['model'])
     ds = AugmentedDataset(get_dataset('synthetic', split='pretrain', cfg=cfg), cfg, seed=0)
     def grad(idx, mode, bn_train=True):
@@ -295,6 +296,8 @@ def main(argv=None):
     from bsdual.predict import load_checkpoint, build_model
     ck, cfg = load_checkpoint(a.checkpoint)
     model = build_model(ck['kind'], cfg); model.load_state_dict(ck['model']); model.eval()
+    from bsdual.fast import use_fast
+    use_fast(model, cfg.fast)                             # the preset's path, as the Predictor runs it
     pairs = data(cfg, a.limit)
     print(f"torch {torch.__version__}, {a.threads} threads, checkpoint {a.checkpoint} ({ck['kind']}, preset {cfg.name})")
     parts = a.parts.split(',')

@@ -260,7 +260,6 @@ d = { 'settings': {'branch': 'main', 'doc_baseurl': '/', 'doc_host': '', 'git_ur
                               'bsdual.denet.ResBlock3d.forward': ('denet.html#resblock3d.forward', 'bsdual/denet.py'),
                               'bsdual.denet._check_input': ('denet.html#_check_input', 'bsdual/denet.py'),
                               'bsdual.denet._interp': ('denet.html#_interp', 'bsdual/denet.py'),
-                              'bsdual.denet._pick': ('denet.html#_pick', 'bsdual/denet.py'),
                               'bsdual.denet._upsample_lastdim': ('denet.html#_upsample_lastdim', 'bsdual/denet.py'),
                               'bsdual.denet.conv_bn3d': ('denet.html#conv_bn3d', 'bsdual/denet.py'),
                               'bsdual.denet.deconv_bn3d': ('denet.html#deconv_bn3d', 'bsdual/denet.py'),

@@ -157,7 +157,7 @@ class ReleaseBranch(nn.Module):
 
     def forward(self, left, right):
         self.check_input(left, right)
-        with recompute_activations():                       # lean BN+ReLU in training (lesson 03)
+        with recompute_activations():                       # lean BN+ReLU in training (appendix 90)
             return self._forward(self.normalise(left), self.normalise(right))
 
     def _forward(self, left, right):

@@ -24,7 +24,7 @@ def conv_bn3d(cin: int, cout: int, stride: int = 1, relu: bool = True) -> ConvBN
     return ConvBN(*layers)
 
 def deconv_bn3d(cin: int, cout: int) -> ConvBN:
-    "deconv3d* of Table I: stride-2 transposed 3x3x3 conv + BN, no ReLU (doubles D, H, W)."
+    "`deconv3d*` of Table I: stride-2 transposed 3x3x3 conv + BN, no ReLU (doubles D, H, W)."
     return ConvBN(nn.ConvTranspose3d(cin, cout, 3, 2, 1, output_padding=1, bias=False),
                   nn.BatchNorm3d(cout))
 
@@ -39,7 +39,7 @@ class ResBlock3d(nn.Module):
 
 # %% ../nbs/05_denet.ipynb #5668e4e2
 class DisparityAttention(nn.Module):
-    "Channel attention with a per-disparity descriptor (squeeze over H, W; excite with Conv1d over D)."
+    "Channel attention per disparity level: squeeze over H, W; excite with Conv1d along D."
     def __init__(self, channels: int, reduction: int = 4, kernel: int = 3):
         super().__init__()
         hidden = max(channels // reduction, 1)
@@ -56,7 +56,7 @@ class DisparityAttention(nn.Module):
 
 # %% ../nbs/05_denet.ipynb #ad4fe887
 class AttentionUNet3d(nn.Module):
-    "One 3D attention U-Net of Table I: [B, C, D, H, W] -> [B, C, D, H, W] (D, H, W divisible by 4)."
+    "One 3D attention U-Net of Table I: [B, C, D, H, W] -> the same shape (D, H, W divisible by 4)."
     def __init__(self, c: int = 32, attention: bool = True, reduction: int = 4):
         super().__init__()
         self.enc1 = nn.Sequential(conv_bn3d(c, 2 * c, stride=2), conv_bn3d(2 * c, 2 * c))
@@ -69,13 +69,13 @@ class AttentionUNet3d(nn.Module):
     def forward(self, x):                                    # (x): [B, C, D, H, W]
         y = self.enc1(x)                                     # (y): [B, 2C, D/2, H/2, W/2]
         z = self.att(self.enc2(y))                           # [B, 4C, D/4, H/4, W/4]
-        y = self.dec2(z, skip=y, relu=True)                  # ReLU(deconv(z) + y): [B, 2C, D/2, ...]
+        y = self.dec2(z, skip=y, relu=True)                  # ReLU(deconv(z) + y): [B, 2C, ...]
         x = self.dec1(y, skip=x, relu=True)                  # ReLU(deconv(y) + x): [B, C, D, H, W]
         return self.out(x)
 
 # %% ../nbs/05_denet.ipynb #b41df8f2
 class CostHead(nn.Module):
-    "Cost head conv3d** C -> 1 (Table I; 'release': conv3d+BN+ReLU first): [B,C,D,H,W] -> [B,1,D,H,W]."
+    "Cost head `conv3d**` of Table I ('release': conv3d+BN+ReLU first): [B,C,D,H,W] -> [B,1,D,H,W]."
     def __init__(self, c: int = 32, kind: str = 'table1'):
         super().__init__()
         if kind not in ('table1', 'release'):
@@ -88,7 +88,7 @@ class CostHead(nn.Module):
 
 # %% ../nbs/05_denet.ipynb #04e6367f
 def interp_matrix(n_out: int, n_in: int, device=None, dtype=torch.float32) -> torch.Tensor:
-    "1D linear interpolation as a matrix [n_out, n_in], matching F.interpolate(align_corners=False)."
+    "1D linear interpolation as a matrix [n_out, n_in], as F.interpolate(align_corners=False)."
     src = ((torch.arange(n_out, dtype=torch.float64) + 0.5) * (n_in / n_out) - 0.5).clamp(min=0)
     i0 = src.floor().long().clamp(max=n_in - 1)
     i1 = (i0 + 1).clamp(max=n_in - 1)
@@ -111,7 +111,7 @@ def _interp(c, S, H, W):
     return interp_matrix(S, d, **kw), interp_matrix(H, h, **kw), interp_matrix(W, w, **kw)
 
 def _upsample_lastdim(c, A_s, A_h, A_w):
-    "Separable trilinear upsampling, disparity last: [B, 1, d, h, w] -> [B, H*W, S] (contiguous)."
+    "Separable trilinear upsampling, disparity last: `[B, 1, d, h, w] -> [B, H*W, S]` (contiguous)."
     B, _, d = c.shape[:3]
     x = c[:, 0] @ A_w.T                                      # [B, d, h, W]
     x = A_h @ x                                              # [B, d, H, W]
@@ -123,20 +123,20 @@ def disparity_probability(C: torch.Tensor) -> torch.Tensor:
     return torch.softmax(-C, 1)
 
 def disparity_regression(P: torch.Tensor) -> torch.Tensor:
-    "Eq. 4: D = sum_s s * P(s), for P [B, S, H, W] -> D [B, H, W]."
+    "Eq. 4: `D = sum_s s P(s)`, for P [B, S, H, W] -> D [B, H, W]."
     s = torch.arange(P.shape[1], device=P.device, dtype=P.dtype)
     return torch.einsum('s,bshw->bhw', s, P)
 
 @keep_float32                                  # Eqs. 3-4 stay float32 under autocast (appendix 91)
 def head_outputs(c: torch.Tensor, S: int, H: int, W: int) -> dict:
-    "A head's cost [B,1,S/4,H/4,W/4] -> {'C': [B,S,H,W], 'P': [B,S,H,W] (Eq. 3), 'D': [B,H,W] (Eq. 4)}."
+    "A head's cost [B,1,S/4,H/4,W/4] -> {'C', 'P' (Eq. 3): [B,S,H,W], 'D' (Eq. 4): [B,H,W]}."
     C = upsample_cost(c, S, H, W)
     P = disparity_probability(C)
     return {'C': C, 'P': P, 'D': disparity_regression(P)}
 
 # %% ../nbs/05_denet.ipynb #0097bbac
 class DEnet(nn.Module):
-    "Disparity estimation network of Table I; `forward(left, right)` -> list of head dicts {'C','P','D'}."
+    "Disparity estimation network of Table I; `forward(left, right)` -> list of {'C','P','D'}."
     def __init__(self, cfg):
         super().__init__()
         self.cfg, self.S = cfg, cfg.max_disp
@@ -188,13 +188,13 @@ DEnet.check_input = _check_input
 
 # %% ../nbs/05_denet.ipynb #6d4bfd98
 def last_two_layers(self) -> tuple:
-    "(conv, its BN) and the final conv3d**: the last U-Net's output layer (Table I) or the head's first."
+    "(conv, its BN) and the final `conv3d**`: the last U-Net's output layer (Table I) or the head's."
     head = self.heads[-1].net
     first = head[0] if len(head) == 2 else self.unets[-1].out      # release head / Table I
     return (first[0], first[1]), head[-1]
 
 def reset_last_layers(self, seed: int):
-    "Re-initialise the last two conv3d layers (and the BN between them) from `seed` (dual-branch init)."
+    "Re-draw the last two conv3d layers (and the BN between them) from `seed` (dual-branch init)."
     g = torch.Generator().manual_seed(int(seed))
     (conv_a, bn), conv_b = self.last_two_layers()
     with torch.no_grad():
@@ -206,9 +206,3 @@ def reset_last_layers(self, seed: int):
     return self
 
 DEnet.last_two_layers, DEnet.reset_last_layers = last_two_layers, reset_last_layers
-
-# %% ../nbs/05_denet.ipynb #895c9005
-def _pick(mask, score):
-    "(y, x) of the highest `score` inside `mask` (as Python ints)."
-    i = torch.where(mask, score, torch.tensor(-float('inf'))).flatten().argmax().item()
-    return divmod(i, mask.shape[1])

@@ -26,12 +26,13 @@ _TWINS: dict = {}                                            # plain class -> it
 
 def register_fast(plain: type, fast: type) -> type:
     "Make `fast` (a subclass of `plain` with other forwards and no new state) the twin of `plain`."
-    if not issubclass(fast, plain): raise TypeError(f'{fast.__name__} must subclass {plain.__name__}')
+    if not issubclass(fast, plain):
+        raise TypeError(f'register_fast: {fast.__name__} must subclass {plain.__name__}')
     _TWINS[plain] = fast
     return fast
 
 def use_fast(model: nn.Module, enabled: bool = True) -> nn.Module:
-    "Swap every module of `model` (in place) to its fast twin, or back to the plain class; returns it."
+    "Swap every module of `model` (in place) to its fast twin, or back to its plain class."
     back = {f: p for p, f in _TWINS.items()}
     for m in model.modules():
         swap = _TWINS if enabled else back
@@ -63,7 +64,7 @@ class _Recipe(Recompute):
         self.alpha = self.beta = None                        # BN as y = alpha * x + beta, set by the forward
 
     def value(self):
-        "y, recomputed (BN's own affine form alpha*x + beta: the same bits) and cached until BN's backward."
+        "y, recomputed (BN's own affine form `alpha x + beta`: the same bits), cached until BN's backward."
         if self.cell[0] is None:
             if (self.x._version, self.w._version, self.b._version) != self.versions:
                 raise RuntimeError('bsdual: a tensor needed to recompute a BN+ReLU output in backward was '
@@ -112,12 +113,12 @@ class lean_bn:
 
 # %% ../nbs/90_fast.ipynb #ff886417
 def _bn_terms(w, b, mean, invstd):
-    "Train-mode BN as an affine map per channel: alpha = w * invstd, beta = b - mean * alpha (as BN's CPU kernel)."
+    "Train-mode BN as an affine map per channel: `alpha = w invstd`, `beta = b - mean alpha` (BN's CPU kernel)."
     alpha = invstd * w
     return alpha, b - mean * alpha
 
 def _affine(x, alpha, beta):
-    "alpha * x + beta, alpha and beta along dim 1, in x's dtype (as BN's mixed-type kernel: one rounding)."
+    "`alpha x + beta`, alpha and beta along dim 1, in x's dtype (as BN's mixed-type kernel: one rounding)."
     shape = (1, -1) + (1,) * (x.dim() - 2)
     return torch.addcmul(beta.view(shape), x, alpha.view(shape)).to(x.dtype)
 
@@ -227,7 +228,7 @@ register_fast(ConvBN, FastConvBN)
 
 # %% ../nbs/90_fast.ipynb #d5b1d508
 def _probabilities(c, A):
-    "P of Eq. 3 as [B, H*W, S] from a head's low-res cost, in one buffer (as in the forward: the same bits)."
+    "P of Eq. 3 as `[B, H*W, S]` from a head's low-res cost, in one buffer (as the forward: the same bits)."
     Pm = _upsample_lastdim(c, *A).neg_()
     return torch._softmax(Pm, -1, False, out=Pm)
 
@@ -298,7 +299,7 @@ _LOWRES = WeakIdKeyDictionary()                             # a head's C -> its 
 def _head_float32(c, S: int, H: int, W: int): return _HeadOutputs.apply(c, S, H, W)
 
 def fused_head_outputs(c: torch.Tensor, S: int, H: int, W: int) -> dict:
-    "Lesson 05's `head_outputs` in one autograd function: {'C': [B,S,H,W], 'P': [B,S,H,W], 'D': [B,H,W]}."
+    "Lesson 05's `head_outputs` as one autograd function: {'C', 'P': [B,S,H,W], 'D': [B,H,W]}."
     low = autocast_dtype(c.device.type)
     C, P, D = _head_float32(c, S, H, W)
     if low is not None and not torch.is_grad_enabled(): C = C.to(low)   # inference: C feeds Confnet
@@ -366,4 +367,5 @@ class FastBranch(Branch):
     def confnet_input(self, C):
         return detached_cost(C, offset_free if self.cfg.confnet_input == 'nll' else None)
 
-for _p, _f in ((DEnet, FastDEnet), (Confnet, FastConfnet), (Branch, FastBranch)): register_fast(_p, _f)
+for _p, _f in ((DEnet, FastDEnet), (Confnet, FastConfnet), (Branch, FastBranch)):
+    register_fast(_p, _f)

@@ -31,13 +31,14 @@ class ResBlock2d(nn.Module):
     "ResNet basic block: two 3x3 conv+BN, identity (or 1x1 conv+BN) shortcut, ReLU after the sum."
     def __init__(self, cin: int, cout: int, stride: int = 1):
         super().__init__()
-        self.body = nn.Sequential(conv_bn(cin, cout, 3, stride), conv_bn(cout, cout, 3, 1, relu=False))
+        self.body = nn.Sequential(conv_bn(cin, cout, 3, stride),
+                                  conv_bn(cout, cout, 3, 1, relu=False))
         self.short = (nn.Identity() if stride == 1 and cin == cout
                       else conv_bn(cin, cout, 1, stride, relu=False))
 
     def forward(self, x):                                    # [B, cin, H, W]
         h = self.body[0](x)                                  # ReLU(BN(W1 * x))
-        return self.body[1](h, skip=self.short(x), relu=True)   # ReLU(BN(W2 * h) + x): [B, cout, H/s, W/s]
+        return self.body[1](h, skip=self.short(x), relu=True)   # ReLU(BN(W2 * h) + x)
 
 # %% ../nbs/03_features.ipynb #b5ab9508
 def init_weights(module: nn.Module) -> nn.Module:
