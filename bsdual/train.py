@@ -30,7 +30,7 @@ __all__ = ['STAGES', 'DATASETS', 'TrainSetupError', 'NonFiniteLossError', 'parse
 # %% ../nbs/10_training.ipynb #40137c57
 STAGES = ('pretrain', 'warmup', 'semi')
 _STAGE_ID = {s: i for i, s in enumerate(STAGES)}
-_BOOKKEEPING = ('checkpoint_every', 'val_every', 'num_workers', 'precision')  # may change on resume
+_BOOKKEEPING = ('checkpoint_every', 'val_every', 'num_workers', 'precision', 'fast')  # may change on resume
 
 class TrainSetupError(ValueError):
     "A training run that cannot start (bad stages, paths, data, devices or resume state)."

@@ -82,3 +82,15 @@ def test_plain_and_fast_tiny_demo_training_step_agree(pair):
         rel = ((g1[n] - g2[n]).norm() / g2[n].norm().clamp_min(1e-30)).item()
         assert rel < 1e-4, (n, rel)                                # float32 round-off: seen < 1e-5
     for n in b1: assert torch.allclose(b1[n].double(), b2[n].double(), rtol=1e-6, atol=1e-7), n
+
+
+def test_a_resume_may_switch_paths():
+    "`fast` changes memory and speed, not the numbers: a run may resume on the other path."
+    from bsdual.train import TrainSetupError, _check_resume
+    cfg = load_preset('micro')
+    ck = {'config': cfg.to_dict(), 'run': {'data': 'synthetic'}}
+    _check_resume(ck, cfg.replace(fast=False), {'data': 'synthetic'}, 'last.pt')
+    old = {k: v for k, v in cfg.to_dict().items() if k != 'fast'}          # written before the key existed
+    _check_resume({'config': old, 'run': ck['run']}, cfg, {'data': 'synthetic'}, 'last.pt')
+    with pytest.raises(TrainSetupError, match='lr'):
+        _check_resume(ck, cfg.replace(lr=1.0), {'data': 'synthetic'}, 'last.pt')
