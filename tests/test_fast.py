@@ -34,7 +34,7 @@ def test_the_switch_is_on_in_every_preset():
 @pytest.mark.parametrize('fast', [True, False])
 def test_tiny_demo_loads_and_predicts_as_before(pair, fast):
     "tiny-demo's state dict loads strictly either way, and gives the outputs recorded before the switch."
-    p = Predictor.pretrained(precision='fp32')
+    p = Predictor.pretrained('tiny-demo', precision='fp32')
     assert is_fast(p.model) and p.cfg.fast                       # its checkpoint has no `fast` key: true
     use_fast(p.model, fast)
     assert is_fast(p.model) == fast
@@ -63,7 +63,7 @@ def test_checkpoint_keys_do_not_depend_on_the_switch(tmp_path):
 
 def test_plain_and_fast_tiny_demo_training_step_agree(pair):
     "One training forward + backward of tiny-demo's branch A on a 64x128 crop: plain vs fast."
-    p = Predictor.pretrained(precision='fp32')
+    p = Predictor.pretrained('tiny-demo', precision='fp32')
     fast = p.model.a.train()
     plain = use_fast(build_model('branch', p.cfg), False).train()
     plain.load_state_dict(fast.state_dict())
