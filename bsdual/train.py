@@ -250,7 +250,9 @@ class Trainer:
         self.log = None
 
     def prepare(self, model: nn.Module) -> nn.Module:
-        "On the device; with several processes synchronised BN, rank 0's weights, DDP (appx. 92)."
+        "On the device; fast path if `cfg.fast` (appendix 90); BN sync, DDP on several processes."
+        from bsdual.fast import use_fast                            # appendix 90: the `fast` key
+        model = use_fast(model.to(self.ctx.device, self.dtype), self.cfg.fast)
         model, self.ddp = distribute(model, self.ctx, self.dtype)
         return model.train()
 
