@@ -23,6 +23,7 @@ from .engine import (TrainSetupError, IndexStream, EpochItems, shard_loader, _mi
                            atomic_link, load_checkpoint, rng_state, set_rng_state, cpu_state_dict,
                            checkpoint_dict, save_checkpoint, restore_optim, check_resume, RunLog, read_log,
                            compact_log, progress_bar)
+_check_resume = check_resume                   # the older private name, still imported by tests
 
 # %% auto #0
 __all__ = ['STAGES', 'NonFiniteLossError', 'parse_stages', 'HalvingLR', 'branch_seeds', 'build_model', 'from_denet', 'loss_mask',
