@@ -349,7 +349,8 @@ def _models(argv) -> int:
         dflt = default_model(a.registry)
         print(f'models in {d}:')
         for c in cards:
-            m = c.get('metrics', {}).get('synthetic_test', {})
+            ms = c.get('metrics', {})
+            m = ms.get('synthetic_test') or ms.get('endoscopic test') or {}   # lesson 18 / 19 cards
             print(
                 f"  {'*' if c['name'] == dflt else ' '} {c['name']:20s} {c.get('kind', '?'):6s} "
                 f"preset {c.get('preset')} (S={c.get('max_disp')})  "

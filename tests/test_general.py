@@ -126,3 +126,16 @@ def test_cli_bad_input(argv, msg, capsys):
     err = capsys.readouterr().err
     assert err.startswith('bsdual general: error:')
     assert msg in err
+
+
+def test_control_is_scored_on_the_target(tmp_path):
+    from bsdual.general import adaptation_control, control_summary
+    out = tmp_path / 'study'
+    r = adaptation_study(out, seeds=(0, 1), n_pairs=10, epochs=1, progress=False)
+    c = adaptation_control(out, seeds=(0, 1), n_pairs=10, epochs=1, progress=False)
+    assert c[0]['scored_on'] == str(out / 'target')
+    assert c[0]['unlabelled'] == str(out / 'control' / 'source')
+    runs = {s: json.loads((out / f'seed-{s}' / 'adapt_report.json').read_text()) for s in (0, 1)}
+    res = control_summary(runs, c, out)
+    assert res['rows']['epe']['before'] == r['rows']['epe']['before']
+    assert (out / 'control.md').read_text().startswith('| on the target')
