@@ -214,20 +214,30 @@ def write_pairs(ds, root, n: int | None = None) -> Path:
 # %% ../nbs/19_general.ipynb #81a023ab
 STUDY_KEYS = ('epe', 'out3', 'mean_conf', 'lr_consistent_pct', 'photo_err')
 
+def _start(model, checkpoint):
+    "The checkpoint a study starts from (a file, or a registered model) and its Config."
+    from bsdual.owndata import model_path
+    from bsdual.predict import load_checkpoint
+    init = Path(checkpoint) if checkpoint is not None else model_path(model)
+    return init, load_checkpoint(init)[1]
+
+def _folder_once(root: Path, ds) -> Path:
+    "Write `ds` as a folder dataset at `root` unless it is there (written aside, then renamed)."
+    if not (root / 'disp').is_dir():
+        tmp = root.with_name(f'.{root.name}.tmp')
+        write_pairs(ds, tmp)
+        tmp.rename(root)
+    return root
+
 def adaptation_study(out, seeds=(0, 1, 2, 3, 4), model: str | None = None, checkpoint=None,
                      n_pairs: int = 80, holdout: int = 5, epochs: int = 2, device=None,
                      progress: bool = True) -> dict:
     "`bsdual adapt` from the bundled model to *another endoscope*, once per seed (done runs kept)."
-    from bsdual.owndata import adapt, model_path
-    from bsdual.predict import load_checkpoint
+    from bsdual.owndata import adapt
     out = Path(out)
-    init = Path(checkpoint) if checkpoint is not None else model_path(model)
-    _, cfg = load_checkpoint(init)
-    target = out / 'target'
-    if not (target / 'disp').is_dir():                           # the target domain, written once
-        tmp = out / '.target.tmp'
-        write_pairs(OtherEndoscope(n_pairs, cfg.synth_h, cfg.synth_w, cfg.max_disp, seed=7000), tmp)
-        tmp.rename(target)
+    init, cfg = _start(model, checkpoint)
+    size = (cfg.synth_h, cfg.synth_w, cfg.max_disp)
+    target = _folder_once(out / 'target', OtherEndoscope(n_pairs, *size, seed=7000))
     runs = {}
     for s in seeds:
         run = out / f'seed-{s}'
@@ -243,19 +253,16 @@ def adaptation_control(out, seeds=(0, 1, 2, 3, 4), model: str | None = None, che
                        n_pairs: int = 80, holdout: int = 5, epochs: int = 2, device=None,
                        progress: bool = True) -> dict:
     "The same adaptation on clean-camera pairs: OUT/control/seed-*, scored on the target."
-    from bsdual.owndata import adapt, model_path, label_free_signals
+    from bsdual.owndata import adapt, label_free_signals
     from bsdual.datasets import get_dataset
-    from bsdual.predict import Predictor, load_checkpoint
+    from bsdual.predict import Predictor
     out = Path(out)
-    init = Path(checkpoint) if checkpoint is not None else model_path(model)
-    _, cfg = load_checkpoint(init)
-    src, target = out / 'control' / 'source', out / 'target'
-    if not (src / 'disp').is_dir():
-        tmp = out / 'control' / '.source.tmp'
-        clean = dict(cast=(1.0, 1.0, 1.0), gamma=1.0, vignette=0.0, blur=0.01, noise=0.01, jpeg=100)
-        write_pairs(OtherEndoscope(n_pairs, cfg.synth_h, cfg.synth_w, cfg.max_disp, seed=7000,
-                                   camera=clean), tmp)
-        tmp.rename(src)
+    init, cfg = _start(model, checkpoint)
+    size, target = (cfg.synth_h, cfg.synth_w, cfg.max_disp), out / 'target'
+    clean = dict(cast=(1.0, 1.0, 1.0), gamma=1.0, vignette=0.0, blur=0.01, noise=0.01, jpeg=100)
+    (out / 'control').mkdir(parents=True, exist_ok=True)
+    src = _folder_once(out / 'control' / 'source',
+                       OtherEndoscope(n_pairs, *size, seed=7000, camera=clean))
     held = get_dataset('folder', str(target), split='heldout', labelled=True, check=False,
                        holdout=holdout)
     runs = {}
