@@ -466,6 +466,7 @@ d = { 'settings': {'branch': 'main', 'doc_baseurl': '/', 'doc_host': '', 'git_ur
                                 'bsdual.general.OtherEndoscope.__init__': ('general.html#otherendoscope.__init__', 'bsdual/general.py'),
                                 'bsdual.general.OtherEndoscope.__len__': ('general.html#otherendoscope.__len__', 'bsdual/general.py'),
                                 'bsdual.general.OtherEndoscope.view': ('general.html#otherendoscope.view', 'bsdual/general.py'),
+                                'bsdual.general._adapt_seed': ('general.html#_adapt_seed', 'bsdual/general.py'),
                                 'bsdual.general._folder_once': ('general.html#_folder_once', 'bsdual/general.py'),
                                 'bsdual.general._general': ('general.html#_general', 'bsdual/general.py'),
                                 'bsdual.general._start': ('general.html#_start', 'bsdual/general.py'),

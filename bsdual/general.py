@@ -229,11 +229,16 @@ def _folder_once(root: Path, ds) -> Path:
         tmp.rename(root)
     return root
 
+def _adapt_seed(run: Path, unlabelled: Path, init: Path, seed: int, **kw) -> dict:
+    "One `bsdual adapt` run at `seed` (resumed if it was interrupted); its report."
+    from bsdual.owndata import adapt
+    return adapt(run, unlabelled, checkpoint=init, overrides={'seed': int(seed)},
+                 resume=(run / 'log.jsonl').exists(), **kw)
+
 def adaptation_study(out, seeds=(0, 1, 2, 3, 4), model: str | None = None, checkpoint=None,
                      n_pairs: int = 80, holdout: int = 5, epochs: int = 2, device=None,
                      progress: bool = True) -> dict:
     "`bsdual adapt` from the bundled model to *another endoscope*, once per seed (done runs kept)."
-    from bsdual.owndata import adapt
     out = Path(out)
     init, cfg = _start(model, checkpoint)
     size = (cfg.synth_h, cfg.synth_w, cfg.max_disp)
@@ -243,9 +248,8 @@ def adaptation_study(out, seeds=(0, 1, 2, 3, 4), model: str | None = None, check
         run = out / f'seed-{s}'
         rep = run / 'adapt_report.json'
         if not rep.exists():
-            adapt(run, target, checkpoint=init, epochs=epochs, holdout=holdout,
-                  overrides={'seed': int(s)}, device=device, resume=(run / 'log.jsonl').exists(),
-                  progress=progress)
+            _adapt_seed(run, target, init, s, epochs=epochs, holdout=holdout, device=device,
+                        progress=progress)
         runs[int(s)] = json.loads(rep.read_text())
     return summarize_study(runs, out)
 
@@ -253,7 +257,7 @@ def adaptation_control(out, seeds=(0, 1, 2, 3, 4), model: str | None = None, che
                        n_pairs: int = 80, holdout: int = 5, epochs: int = 2, device=None,
                        progress: bool = True) -> dict:
     "The same adaptation on clean-camera pairs: OUT/control/seed-*, scored on the target."
-    from bsdual.owndata import adapt, label_free_signals
+    from bsdual.owndata import label_free_signals
     from bsdual.datasets import get_dataset
     from bsdual.predict import Predictor
     out = Path(out)
@@ -270,9 +274,8 @@ def adaptation_control(out, seeds=(0, 1, 2, 3, 4), model: str | None = None, che
         run = out / 'control' / f'seed-{s}'
         rep = run / 'control_report.json'
         if not rep.exists():
-            r = adapt(run, src, checkpoint=init, epochs=epochs, holdout=holdout,
-                      overrides={'seed': int(s)}, device=device,
-                      resume=(run / 'log.jsonl').exists(), progress=progress)
+            r = _adapt_seed(run, src, init, s, epochs=epochs, holdout=holdout, device=device,
+                            progress=progress)
             P = Predictor.from_checkpoint(run / 'model.pt', device=device)
             r = {**r, 'after': label_free_signals(P, held), 'scored_on': str(target)}
             rep.write_text(json.dumps(r, indent=1))

@@ -541,32 +541,12 @@ def test_rectification_warnings_in_predict_and_adapt(tmp_path, run, capsys):
 def test_rectify_bad_calibration(tmp_path, capsys):
     _, _, _, cal = _derectified(tmp_path)
     write_filestorage(tmp_path / 'c.yaml', {k: v for k, v in cal.items() if k not in ('D2', 'T')})
-    rc, _, err = _cli(
-        [
-            'rectify',
-            tmp_path / 'raw/left',
-            tmp_path / 'raw/right',
-            '--calib',
-            tmp_path / 'c.yaml',
-            '--out',
-            tmp_path / 'r',
-        ],
-        capsys,
-    )
+    argv = ['rectify', tmp_path / 'raw/left', tmp_path / 'raw/right',
+            '--calib', tmp_path / 'c.yaml', '--out', tmp_path / 'r']
+    rc, _, err = _cli(argv, capsys)
     assert rc == 2 and str(tmp_path / 'c.yaml') in err and "'D2'" in err and err.count('\n') == 1
     (tmp_path / 'c.yaml').write_text('%YAML:1.0\nK1: [1, 2\n')
-    rc, _, err = _cli(
-        [
-            'rectify',
-            tmp_path / 'raw/left',
-            tmp_path / 'raw/right',
-            '--calib',
-            tmp_path / 'c.yaml',
-            '--out',
-            tmp_path / 'r',
-        ],
-        capsys,
-    )
+    rc, _, err = _cli(argv, capsys)
     assert rc == 2 and str(tmp_path / 'c.yaml') in err
 
 
