@@ -2,7 +2,7 @@
 
 Usage: python benchmarks/bench_denet.py [--phases matmul,train,infer,tiny] [--reps 3] [--batch 1|3] [--no-attention]
                                         [--loss sum|mean] [--recompute-features preset|on|off] [--mmap-threshold BYTES]
-                                        [--fast preset|on|off]
+                                        [--fast preset|on|off] [--cpu-heap preset|retain|system]
                                         [--precisions fp32,bf16] [--rounds N]
 
 `--precisions fp32,bf16` runs every phase at each precision (`bsdual.precision`: bf16 = autocast with the heads
@@ -27,6 +27,10 @@ path of `bsdual.fast` (appendix 90) or the plain modules of the lessons, the sam
 `--mmap-threshold N` runs the phases with glibc's MALLOC_MMAP_THRESHOLD_=N (blocks >= N bytes are
 mmapped and returned to the OS when freed; without it glibc raises the threshold dynamically up to
 32 MiB and freed 25 MiB volumes stay in the heap, fragmenting it: peak RSS > peak live memory).
+`--cpu-heap` overrides the preset key `cpu_heap` (retain in every preset; appendix 90, `bsdual.fast.retain_heap`):
+`retain` has glibc serve blocks up to 1 GiB from the heap and never trim it, so a step reuses the memory the
+previous step freed instead of page-faulting fresh pages (as `bsdual train` and the Predictor do); `system`
+leaves malloc alone. It does nothing when `--mmap-threshold` (or any MALLOC_* variable) tunes malloc already.
 `CPU` is the process CPU time of that run (user + system, both threads; OpenMP spin-waits included).
 FLOPs are counted by `torch.utils.flop_counter.FlopCounterMode` in an untimed run: every convolution and
 matrix product, forward and (for the training step) backward, as executed.
@@ -60,9 +64,11 @@ def build(preset, args):
     if args.no_attention: over['attention'] = False
     if args.recompute_features != 'preset': over['recompute_features'] = args.recompute_features == 'on'
     if args.fast != 'preset': over['fast'] = args.fast == 'on'
+    if args.cpu_heap != 'preset': over['cpu_heap'] = args.cpu_heap
     cfg = load_preset(preset, **over)
     torch.manual_seed(0)
-    from bsdual.fast import use_fast                     # the preset's `fast` key, as train and predict do
+    from bsdual.fast import use_fast, retain_heap        # the preset's `fast` and `cpu_heap`, as train and predict
+    args.heap = retain_heap(cfg.cpu_heap, 'cpu')
     try:
         from bsdual.confnet import Branch
         return cfg, use_fast(Branch(cfg), cfg.fast), True
@@ -120,7 +126,7 @@ def phase_train(args, preset='paper', H=256, W=256, B=None):
     flops = counted_flops(fwd_bwd)                         # after the timed steps: not in the peak
     return {'preset': preset, 'size': f'{B}x3x{H}x{W}', 'S': cfg.max_disp, 'attention': cfg.attention,
             'confnet': with_conf, 'train_step_s': t, 'cpu_s': cpu, 'load': os.getloadavg()[0], 'peak_rss_mb': peak, 'rss_before_mb': base,
-            'train_gflop': flops / 1e9, 'gflops': flops / t / 1e9}
+            'train_gflop': flops / 1e9, 'gflops': flops / t / 1e9, 'heap': args.heap}
 
 
 def phase_infer(args, H=256, W=512):
@@ -137,7 +143,7 @@ def phase_infer(args, H=256, W=512):
     flops = counted_flops(run)
     return {'preset': 'paper', 'size': f'1x3x{H}x{W}', 'S': cfg.max_disp, 'attention': cfg.attention,
             'confnet': with_conf, 'infer_s': t, 'cpu_s': cpu, 'load': os.getloadavg()[0], 'peak_rss_mb': peak, 'rss_before_mb': base,
-            'infer_gflop': flops / 1e9, 'gflops': flops / t / 1e9}
+            'infer_gflop': flops / 1e9, 'gflops': flops / t / 1e9, 'heap': args.heap}
 
 
 def phase_tiny(args):
@@ -159,6 +165,8 @@ def main(argv=None):
     p.add_argument('--fast', choices=('preset', 'on', 'off'), default='preset',
                    help='the fast path of bsdual.fast (preset key `fast`, on in every preset) or the plain modules')
     p.add_argument('--mmap-threshold', type=int, default=0)
+    p.add_argument('--cpu-heap', choices=('preset', 'retain', 'system'), default='preset',
+                   help="the preset key `cpu_heap` (retain in every preset: freed large blocks kept for reuse) or an override")
     p.add_argument('--precisions', default='fp32', help='comma list of fp32|bf16|auto, each phase at each [default: fp32]')
     p.add_argument('--rounds', type=int, default=1, help='repeat every phase and precision this many times, in turn')
     p.add_argument('--precision', default='fp32', help=argparse.SUPPRESS)
@@ -178,7 +186,7 @@ def main(argv=None):
                        '--batch', str(args.batch),
                        '--loss', args.loss, '--precision', prec]
                 if args.no_attention: cmd.append('--no-attention')
-                cmd += ['--recompute-features', args.recompute_features, '--fast', args.fast]
+                cmd += ['--recompute-features', args.recompute_features, '--fast', args.fast, '--cpu-heap', args.cpu_heap]
                 env = dict(os.environ, **({'MALLOC_MMAP_THRESHOLD_': str(args.mmap_threshold)} if args.mmap_threshold else {}))
                 res = subprocess.run(cmd, capture_output=True, text=True, env=env)
                 if res.returncode: sys.exit(f"phase {ph} ({prec}) failed:\n{res.stderr}")
@@ -204,7 +212,7 @@ def report(out, args, precs, k):
     mm = out.get(('matmul', precs[0]), {}).get('matmul_gflops')
     print(f"[round {k + 1}] torch {torch.__version__}, {args.threads} threads, attention={'off' if args.no_attention else 'on'}, "
           f"best of {args.reps} after 1 warm-up, loss={args.loss}, recompute_features={args.recompute_features}, fast={args.fast}, "
-          f"MALLOC_MMAP_THRESHOLD_={args.mmap_threshold or 'glibc default'}, load average at end {os.getloadavg()[0]:.1f}")
+          f"cpu_heap={args.cpu_heap}, MALLOC_MMAP_THRESHOLD_={args.mmap_threshold or 'glibc default'}, load average at end {os.getloadavg()[0]:.1f}")
     if mm: print(f"fp32 matmul 4096^2: {mm:.0f} GFLOP/s")
     for prec in precs:
         for ph in ('train', 'tiny'):
@@ -213,14 +221,14 @@ def report(out, args, precs, k):
                 frac = f", {o['gflops'] / mm:.0%} of fp32 matmul" if mm else ''
                 print(f"[{prec}] {o['preset']} training step {o['size']} S={o['S']} (confnet: {o['confnet']}): "
                       f"{o['train_step_s']:.2f} s (CPU {o['cpu_s']:.2f} s, load {o['load']:.1f}), peak RSS {o['peak_rss_mb']:.0f} MiB "
-                      f"({o['peak_rss_mb'] - o['rss_before_mb']:.0f} above model), "
+                      f"({o['peak_rss_mb'] - o['rss_before_mb']:.0f} above model, heap {'retained' if o.get('heap') else 'system'}), "
                       f"{o['train_gflop']:.0f} GFLOP -> {o['gflops']:.0f} GFLOP/s{frac}")
         if ('infer', prec) in out:
             o = _same_work(out, 'infer', prec, precs[0], 'infer')
             frac = f", {o['gflops'] / mm:.0%} of fp32 matmul" if mm else ''
             print(f"[{prec}] paper inference {o['size']} S={o['S']} (eval, no_grad, confnet: {o['confnet']}): "
                   f"{o['infer_s']:.2f} s (CPU {o['cpu_s']:.2f} s, load {o['load']:.1f}), peak RSS {o['peak_rss_mb']:.0f} MiB "
-                  f"({o['peak_rss_mb'] - o['rss_before_mb']:.0f} above model), "
+                  f"({o['peak_rss_mb'] - o['rss_before_mb']:.0f} above model, heap {'retained' if o.get('heap') else 'system'}), "
                   f"{o['infer_gflop']:.0f} GFLOP -> {o['gflops']:.0f} GFLOP/s{frac}")
     if len(precs) > 1:
         a, b = precs[0], precs[1]

@@ -17,9 +17,10 @@ from .denet import DEnet, upsample_cost, _interp, _upsample_lastdim
 from .confnet import Confnet, Branch, offset_free
 
 # %% auto #0
-__all__ = ['register_fast', 'use_fast', 'is_fast', 'Recompute', 'register_recompute', 'no_running_stats', 'recompute_activations',
-           'lean_enabled', 'lean_bn', 'bn_act', 'conv_bn_act', 'FastConvBN', 'CostRecompute', 'VolumeRecompute',
-           'fused_head_outputs', 'MappedRecompute', 'detached_cost', 'FastDEnet', 'FastConfnet', 'FastBranch']
+__all__ = ['HEAP_MODES', 'register_fast', 'use_fast', 'is_fast', 'Recompute', 'register_recompute', 'no_running_stats',
+           'recompute_activations', 'lean_enabled', 'lean_bn', 'bn_act', 'conv_bn_act', 'FastConvBN', 'CostRecompute',
+           'VolumeRecompute', 'fused_head_outputs', 'MappedRecompute', 'detached_cost', 'FastDEnet', 'FastConfnet',
+           'FastBranch', 'heap_tuned_by_user', 'retain_heap']
 
 # %% ../nbs/90_fast.ipynb #2f553a48
 _TWINS: dict = {}                                            # plain class -> its fast twin
@@ -369,3 +370,35 @@ class FastBranch(Branch):
 
 for _p, _f in ((DEnet, FastDEnet), (Confnet, FastConfnet), (Branch, FastBranch)):
     register_fast(_p, _f)
+
+# %% ../nbs/90_fast.ipynb #82c9e4f1
+import ctypes, os, sys
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3                # mallopt parameters (glibc's malloc.h)
+_HEAP_ENV = ('MALLOC_MMAP_THRESHOLD_', 'MALLOC_TRIM_THRESHOLD_', 'MALLOC_TOP_PAD_', 'GLIBC_TUNABLES')
+HEAP_MODES = ('retain', 'system')
+_HEAP = {'retained': False}
+
+def _glibc():
+    "The process's C library if it is glibc (it has `mallopt`), else None."
+    if not sys.platform.startswith('linux'): return None
+    try: libc = ctypes.CDLL(None)
+    except OSError: return None
+    return libc if hasattr(libc, 'gnu_get_libc_version') and hasattr(libc, 'mallopt') else None
+
+def heap_tuned_by_user(env=None) -> bool:
+    "True if the environment already tunes malloc (glibc's variables, or a preloaded allocator)."
+    env = os.environ if env is None else env
+    return any(k in env for k in _HEAP_ENV) or 'malloc' in env.get('LD_PRELOAD', '')
+
+def retain_heap(mode: str = 'retain', device='cpu') -> bool:
+    "`cpu_heap = retain` on a CPU: freed large blocks stay in the heap for reuse. True if that is on."
+    if mode not in HEAP_MODES:
+        raise ValueError(f'cpu_heap: {mode!r}: choose {" or ".join(HEAP_MODES)}')
+    libc = _glibc()
+    if (mode == 'retain' and torch.device(device).type == 'cpu' and libc is not None
+            and not heap_tuned_by_user() and not _HEAP['retained']):
+        big = ctypes.c_int(2 ** 31 - 1)                      # the largest value mallopt takes
+        ok = libc.mallopt(_M_MMAP_THRESHOLD, ctypes.c_int(1 << 30))   # blocks up to 1 GiB: heap
+        _HEAP['retained'] = bool(ok and libc.mallopt(_M_TRIM_THRESHOLD, big))   # never trimmed
+    return _HEAP['retained']

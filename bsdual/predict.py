@@ -93,7 +93,8 @@ class Predictor:
         if kind not in KINDS: raise ValueError(f'unknown model kind {kind!r} (expected one of {", ".join(KINDS)})')
         self.cfg, self.kind, self.name = cfg, kind, name
         self.device = default_device(device)
-        from bsdual.fast import use_fast                      # appendix 90: the preset's `fast` key
+        from bsdual.fast import use_fast, retain_heap         # appendix 90: `fast` and `cpu_heap`
+        retain_heap(cfg.cpu_heap, self.device)
         self.model = use_fast(model.to(self.device).eval(), cfg.fast)
         dt = next(self.model.parameters()).dtype
         # precision None: the preset's key (auto: bfloat16 where the hardware has it; lesson 91)
