@@ -363,6 +363,8 @@ d = { 'settings': {'branch': 'main', 'doc_baseurl': '/', 'doc_host': '', 'git_ur
             'bsdual.features': { 'bsdual.features.Compress': ('features.html#compress', 'bsdual/features.py'),
                                  'bsdual.features.Compress.__init__': ('features.html#compress.__init__', 'bsdual/features.py'),
                                  'bsdual.features.Compress.forward': ('features.html#compress.forward', 'bsdual/features.py'),
+                                 'bsdual.features.Conv1x1': ('features.html#conv1x1', 'bsdual/features.py'),
+                                 'bsdual.features.Conv1x1.forward': ('features.html#conv1x1.forward', 'bsdual/features.py'),
                                  'bsdual.features.ConvBN': ('features.html#convbn', 'bsdual/features.py'),
                                  'bsdual.features.ConvBN.forward': ('features.html#convbn.forward', 'bsdual/features.py'),
                                  'bsdual.features.FeatureExtractor': ('features.html#featureextractor', 'bsdual/features.py'),

@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from torch.utils.weak import WeakIdKeyDictionary
 from torch.utils.checkpoint import checkpoint
 from .precision import autocast_dtype, keep_float32, to_float32
-from .features import ConvBN
+from .features import ConvBN, Conv1x1
 from .cost_volume import feature_volume
 from .denet import DEnet, upsample_cost, _interp, _upsample_lastdim
 from .confnet import Confnet, Branch, offset_free
@@ -194,7 +194,7 @@ _POINTWISE = torch.ops.mkldnn._convolution_pointwise if _HAS_PW else None   # co
 def _fusable(conv, x) -> bool:
     "bfloat16 autocast inference on a CPU, a plain Conv2d/Conv3d: conv (+ skip) (+ ReLU) in one oneDNN call."
     return (_POINTWISE is not None and x.device.type == 'cpu'
-            and type(conv) in (nn.Conv2d, nn.Conv3d)
+            and type(conv) in (nn.Conv2d, nn.Conv3d, Conv1x1)       # Conv1x1: lesson 03
             and conv.padding_mode == 'zeros' and not isinstance(conv.padding, str)
             and autocast_dtype('cpu') == torch.bfloat16)
 

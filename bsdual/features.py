@@ -9,7 +9,7 @@ from torch import nn
 import torch.nn.functional as F
 
 # %% auto #0
-__all__ = ['ConvBN', 'conv_bn', 'ResBlock2d', 'init_weights', 'FeatureExtractor', 'Compress', 'extract_pair']
+__all__ = ['ConvBN', 'Conv1x1', 'conv_bn', 'ResBlock2d', 'init_weights', 'FeatureExtractor', 'Compress', 'extract_pair']
 
 # %% ../nbs/03_features.ipynb #cb8f2b3a
 class ConvBN(nn.Sequential):
@@ -20,9 +20,16 @@ class ConvBN(nn.Sequential):
         if relu is None: relu = len(self) > 2                # the layer's own ReLU, if it has one
         return F.relu(y) if relu else y
 
+class Conv1x1(nn.Conv2d):
+    "A strided 1x1 convolution as the 1x1 convolution of every `stride`-th pixel (the same sums)."
+    def forward(self, x):                                    # [B, cin, H, W]
+        sh, sw = self.stride
+        return F.conv2d(x[:, :, ::sh, ::sw], self.weight, self.bias)   # [B, cout, H/sh, W/sw]
+
 def conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1, relu: bool = True) -> ConvBN:
     "A 2D convolution + BN (+ ReLU), padding k//2 (Table I default)."
-    layers = [nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout)]
+    conv = Conv1x1 if k == 1 and stride > 1 else nn.Conv2d  # the strided 1x1 shortcut: see below
+    layers = [conv(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout)]
     if relu: layers.append(nn.ReLU(inplace=True))
     return ConvBN(*layers)
 

@@ -255,3 +255,36 @@ def test_paper_shapes():
     assert C.shape == (1, 192, 256, 256)
     assert D.shape == (1, 256, 256)
     assert torch.isfinite(C).all() and (D >= 0).all() and (D <= 191).all()
+
+
+# one training step of the tiny branch (fp32 and bf16 autocast, one thread) at crops whose strided 1x1 shortcut
+# (8 -> 16 channels, channels-last) crashed oneDNN's weight gradient before lesson 03's Conv1x1
+CRASH_STEP = r'''
+import sys, torch
+torch.set_num_threads(1)
+from bsdual.config import load_preset
+from bsdual.confnet import Branch
+from bsdual.fast import use_fast
+H, W, fast, prec = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3] == 'fast', sys.argv[4]
+cfg = load_preset('tiny', fast=fast, precision='fp32')
+torch.manual_seed(0)
+model = use_fast(Branch(cfg), cfg.fast).train()
+l, r = torch.rand(2, 3, H, W), torch.rand(2, 3, H, W)
+with torch.autocast('cpu', torch.bfloat16, enabled=prec == 'bf16'):
+    heads = model(l, r)
+    loss = sum(h['D'].float().mean() for h in heads)
+loss.backward()
+for _ in range(3): junk = [torch.rand(1000, 1000) for _ in range(50)]   # reuse the heap after backward
+print('ok', all(p.grad is not None for p in model.denet.parameters() if p.requires_grad))
+'''
+
+
+@pytest.mark.parametrize('size, path, prec', [((96, 160), 'fast', 'fp32'), ((96, 160), 'plain', 'fp32'),
+                                              ((128, 256), 'fast', 'fp32'), ((64, 256), 'plain', 'fp32'),
+                                              ((96, 160), 'fast', 'bf16')])
+def test_tiny_training_step_survives_crops_that_crashed_onednn(size, path, prec):
+    import subprocess, sys
+    res = subprocess.run([sys.executable, '-c', CRASH_STEP, *map(str, size), path, prec],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, (res.returncode, res.stderr[-2000:])
+    assert res.stdout.strip().splitlines()[-1] == 'ok True'
