@@ -62,8 +62,9 @@ class Config:
     recompute_features: bool = _f(False, 'training: recompute the 2D features and C_feat in backward instead of storing them (less memory, slower)')
     fast: bool = _f(True, 'the fast path of appendix 90 (lean BN+ReLU, recomputation, fused heads in training, '
                     'BN folded at inference; the same weights and numbers); false: the plain modules of lessons 03-06')
-    cpu_heap: str = _f('retain', "CPU runs: 'retain' keeps freed large blocks in the process for reuse "
-                       "(glibc; faster steps, higher peak memory; appendix 90) or 'system' (malloc as is)")
+    cpu_heap: str = _f('retain', "CPU runs: 'retain' keeps freed large blocks in the process "
+                       "for reuse (glibc; faster steps, higher peak memory; appendix 90) or "
+                       "'system' (malloc as is)")
     # deep supervision
     deep_supervision: bool = _f(True, 'supervise every training head (else only the last)')
     value_weights: tuple[float, ...] = _f((0.5, 0.5, 0.7, 1.0), 'L_value weights of the 4 training heads')
@@ -207,7 +208,8 @@ def validate(c: Config, source: str = 'override') -> Config:
     _check(c.lr > 0, 'lr', 'must be > 0', source)
     _check(c.confnet_input in ('nll', 'cost'), 'confnet_input', f"{c.confnet_input!r}: choose nll or cost", source)
     _check(c.confnet_init in ('default', 'neutral'), 'confnet_init', f"{c.confnet_init!r}: choose default or neutral", source)
-    _check(c.cpu_heap in ('retain', 'system'), 'cpu_heap', f"{c.cpu_heap!r}: choose retain or system", source)
+    _check(c.cpu_heap in ('retain', 'system'), 'cpu_heap',
+           f"{c.cpu_heap!r}: choose retain or system", source)
     _check(c.cost_head in ('table1', 'release'), 'cost_head', f"{c.cost_head!r}: choose table1 or release", source)
     _check(c.synth_label_domain in ('endoscopic', 'shapes', 'general'), 'synth_label_domain',
            f"{c.synth_label_domain!r}: choose endoscopic, shapes or general", source)

@@ -342,7 +342,8 @@ def set_rng_state(r: dict):
     if 'cuda' in r and torch.cuda.is_available(): torch.cuda.set_rng_state_all(r['cuda'])
 
 # %% ../nbs/92_engineering.ipynb #68d797bd
-_BOOKKEEPING = ('checkpoint_every', 'val_every', 'num_workers', 'precision', 'fast', 'cpu_heap')  # resume may change
+# keys a resume may change
+_BOOKKEEPING = ('checkpoint_every', 'val_every', 'num_workers', 'precision', 'fast', 'cpu_heap')
 
 def cpu_state_dict(model) -> dict:
     "A CPU copy of the model's state dict."

@@ -375,7 +375,8 @@ for _p, _f in ((DEnet, FastDEnet), (Confnet, FastConfnet), (Branch, FastBranch))
 import ctypes, os, sys
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3                # mallopt parameters (glibc's malloc.h)
-_HEAP_ENV = ('MALLOC_MMAP_THRESHOLD_', 'MALLOC_TRIM_THRESHOLD_', 'MALLOC_TOP_PAD_', 'GLIBC_TUNABLES')
+_HEAP_ENV = ('MALLOC_MMAP_THRESHOLD_', 'MALLOC_TRIM_THRESHOLD_', 'MALLOC_TOP_PAD_',
+             'GLIBC_TUNABLES')
 HEAP_MODES = ('retain', 'system')
 _HEAP = {'retained': False}
 
@@ -392,7 +393,7 @@ def heap_tuned_by_user(env=None) -> bool:
     return any(k in env for k in _HEAP_ENV) or 'malloc' in env.get('LD_PRELOAD', '')
 
 def retain_heap(mode: str = 'retain', device='cpu') -> bool:
-    "`cpu_heap = retain` on a CPU: freed large blocks stay in the heap for reuse. True if that is on."
+    "`cpu_heap = retain` on a CPU: freed large blocks stay in the heap for reuse; True if on."
     if mode not in HEAP_MODES:
         raise ValueError(f'cpu_heap: {mode!r}: choose {" or ".join(HEAP_MODES)}')
     libc = _glibc()

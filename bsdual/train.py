@@ -251,8 +251,8 @@ class Trainer:
         self.log = None
 
     def prepare(self, model: nn.Module) -> nn.Module:
-        "On the device; fast path and CPU heap per `cfg` (appendix 90); BN sync, DDP on several processes."
-        from bsdual.fast import use_fast, retain_heap               # appendix 90: `fast`, `cpu_heap`
+        "On the device; fast path and CPU heap per `cfg` (appendix 90); BN sync, DDP if several."
+        from bsdual.fast import use_fast, retain_heap       # appendix 90: `fast`, `cpu_heap`
         retain_heap(self.cfg.cpu_heap, self.ctx.device)
         model = use_fast(model.to(self.ctx.device, self.dtype), self.cfg.fast)
         model, self.ddp = distribute(model, self.ctx, self.dtype)

@@ -257,8 +257,9 @@ def test_paper_shapes():
     assert torch.isfinite(C).all() and (D >= 0).all() and (D <= 191).all()
 
 
-# one training step of the tiny branch (fp32 and bf16 autocast, one thread) at crops whose strided 1x1 shortcut
-# (8 -> 16 channels, channels-last) crashed oneDNN's weight gradient before lesson 03's Conv1x1
+# one training step of the tiny branch (fp32 and bf16 autocast, one thread) at crops whose strided
+# 1x1 shortcut (8 -> 16 channels, channels-last) crashed oneDNN's weight gradient before lesson
+# 03's Conv1x1
 CRASH_STEP = r'''
 import sys, torch
 torch.set_num_threads(1)
@@ -274,14 +275,14 @@ with torch.autocast('cpu', torch.bfloat16, enabled=prec == 'bf16'):
     heads = model(l, r)
     loss = sum(h['D'].float().mean() for h in heads)
 loss.backward()
-for _ in range(3): junk = [torch.rand(1000, 1000) for _ in range(50)]   # reuse the heap after backward
+for _ in range(3): junk = [torch.rand(1000, 1000) for _ in range(50)]   # reuse the heap
 print('ok', all(p.grad is not None for p in model.denet.parameters() if p.requires_grad))
 '''
 
 
-@pytest.mark.parametrize('size, path, prec', [((96, 160), 'fast', 'fp32'), ((96, 160), 'plain', 'fp32'),
-                                              ((128, 256), 'fast', 'fp32'), ((64, 256), 'plain', 'fp32'),
-                                              ((96, 160), 'fast', 'bf16')])
+@pytest.mark.parametrize('size, path, prec', [
+    ((96, 160), 'fast', 'fp32'), ((96, 160), 'plain', 'fp32'), ((128, 256), 'fast', 'fp32'),
+    ((64, 256), 'plain', 'fp32'), ((96, 160), 'fast', 'bf16')])
 def test_tiny_training_step_survives_crops_that_crashed_onednn(size, path, prec):
     import subprocess, sys
     res = subprocess.run([sys.executable, '-c', CRASH_STEP, *map(str, size), path, prec],

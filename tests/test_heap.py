@@ -1,6 +1,7 @@
-"""The preset key `cpu_heap` (appendix 90, `bsdual.fast.retain_heap`): it changes where memory comes from and
-no number; it steps aside when the user tunes malloc; the trainer and the Predictor apply it; bad values give
-one clear error. Each process-level check runs in a fresh subprocess (mallopt acts on the whole process)."""
+"""The preset key `cpu_heap` (appendix 90, `bsdual.fast.retain_heap`): it changes where memory
+comes from and no number; it steps aside when the user tunes malloc; the trainer and the Predictor
+apply it; bad values give one clear error. Each process-level check runs in a fresh subprocess
+(mallopt acts on the whole process)."""
 import json, os, subprocess, sys
 import pytest
 import torch
@@ -10,8 +11,8 @@ from bsdual.fast import _glibc, heap_tuned_by_user, retain_heap
 
 GLIBC = _glibc() is not None
 
-# three Adam steps of the tiny branch (fp32, one thread) on fixed inputs; prints whether the heap was
-# retained, a digest of every parameter and BN buffer afterwards, and the last loss
+# three Adam steps of the tiny branch (fp32, one thread) on fixed inputs; prints whether the heap
+# was retained, a digest of every parameter and BN buffer afterwards, and the last loss
 STEPS = r'''
 import hashlib, json, sys, torch
 torch.set_num_threads(1)
@@ -33,14 +34,15 @@ for _ in range(3):
     loss.backward()
     opt.step()
 h = hashlib.sha256()
-for t in model.state_dict().values(): h.update(t.detach().reshape(-1).contiguous().view(torch.uint8).numpy().tobytes())
+for t in model.state_dict().values():
+    h.update(t.detach().reshape(-1).contiguous().view(torch.uint8).numpy().tobytes())
 print(json.dumps({'retained': on, 'digest': h.hexdigest(), 'loss': loss.item()}))
 '''
 
 
 def _run(code, *args, env):
-    res = subprocess.run([sys.executable, '-c', code, *args], capture_output=True, text=True, env=env,
-                         timeout=300)
+    res = subprocess.run([sys.executable, '-c', code, *args], capture_output=True, text=True,
+                         env=env, timeout=300)
     assert res.returncode == 0, res.stderr
     return json.loads(res.stdout.strip().splitlines()[-1])
 
@@ -61,7 +63,8 @@ def test_retained_heap_changes_no_number():
 
 
 def test_retain_heap_steps_aside_when_the_user_tunes_malloc():
-    code = 'import json; from bsdual.fast import retain_heap; print(json.dumps(retain_heap("retain", "cpu")))'
+    code = ('import json; from bsdual.fast import retain_heap; '
+            'print(json.dumps(retain_heap("retain", "cpu")))')
     assert _run(code, env={**_clean_env(), 'MALLOC_MMAP_THRESHOLD_': '4194304'}) is False
 
 
@@ -98,7 +101,8 @@ def test_trainer_and_predictor_apply_the_preset_key(monkeypatch):
     from bsdual.predict import Predictor
     from bsdual.train import Trainer
     calls = []
-    monkeypatch.setattr(bsdual.fast, 'retain_heap', lambda mode, device: calls.append((mode, str(device))))
+    record = lambda mode, device: calls.append((mode, str(device)))
+    monkeypatch.setattr(bsdual.fast, 'retain_heap', record)
     cfg = load_preset('micro', cpu_heap='system')
     Trainer(cfg, 'unused', None, {}, DistContext(0, 1, torch.device('cpu'))).prepare(Branch(cfg))
     Predictor(Branch(cfg), cfg, kind='branch', device='cpu')
