@@ -233,6 +233,7 @@ d = { 'settings': {'branch': 'main', 'doc_baseurl': '/', 'doc_host': '', 'git_ur
                                'bsdual.engine.make_data': ('engineering.html#make_data', 'bsdual/engine.py'),
                                'bsdual.engine.progress_bar': ('engineering.html#progress_bar', 'bsdual/engine.py'),
                                'bsdual.engine.read_log': ('engineering.html#read_log', 'bsdual/engine.py'),
+                               'bsdual.engine.read_torch_file': ('engineering.html#read_torch_file', 'bsdual/engine.py'),
                                'bsdual.engine.resolve_device': ('engineering.html#resolve_device', 'bsdual/engine.py'),
                                'bsdual.engine.restore_optim': ('engineering.html#restore_optim', 'bsdual/engine.py'),
                                'bsdual.engine.rng_state': ('engineering.html#rng_state', 'bsdual/engine.py'),

@@ -18,6 +18,7 @@ from .fast import fused_head_outputs as head_outputs
 from .data import unpad
 from .predict import CheckpointError, ARCH_KEYS
 from .train import TrainSetupError, atomic_save
+from .engine import read_torch_file
 
 # %% auto #0
 __all__ = ['BRANCHES', 'REPO', 'CONVENTIONS', 'conv_bn2d', 'PlainBlock', 'ReleaseFeatures', 'Hourglass3d', 'ReleaseConfnet',
@@ -454,11 +455,7 @@ def check_run(cfg: Config, stages, init_ck: dict | None, init=None):
 def read_release(path, max_disp: int | None = None) -> dict:
     "Read the authors' checkpoint file (weights_only) and convert it: a bsdual checkpoint dict."
     path = Path(path)
-    if not path.is_file(): raise CheckpointError(f'checkpoint {path}: file not found')
-    try: ck = torch.load(path, map_location='cpu', weights_only=True)
-    except Exception as e:
-        raise CheckpointError(f'checkpoint {path}: not a readable torch checkpoint '
-                              f'({type(e).__name__}: {str(e).splitlines()[0][:200]})') from None
+    ck = read_torch_file(path, CheckpointError)
     if isinstance(ck, dict) and ck.get('format') == 'bsdual':
         raise CheckpointError(f'checkpoint {path}: already a bsdual checkpoint (nothing to do)')
     out = convert_release(ck, f'checkpoint {path}', max_disp)

@@ -19,9 +19,9 @@ from .datasets import get_dataset
 __all__ = ['DATASETS', 'PLAIN', 'LOG_KEYS', 'TrainSetupError', 'IndexStream', 'EpochItems', 'shard_loader', 'RunData',
            'make_data', 'DistContext', 'resolve_device', 'setup_distributed', 'all_reduce', 'DistBatchNorm',
            'convert_batchnorm', 'allreduce_grads', 'data_parallel', 'zero_touch', 'distribute', 'to_device', 'barrier',
-           'teardown', 'StepRunner', 'atomic_save', 'atomic_link', 'load_checkpoint', 'rng_state', 'set_rng_state',
-           'cpu_state_dict', 'checkpoint_dict', 'save_checkpoint', 'restore_optim', 'check_resume', 'RunLog',
-           'read_log', 'compact_log', 'progress_bar']
+           'teardown', 'StepRunner', 'atomic_save', 'atomic_link', 'read_torch_file', 'load_checkpoint', 'rng_state',
+           'set_rng_state', 'cpu_state_dict', 'checkpoint_dict', 'save_checkpoint', 'restore_optim', 'check_resume',
+           'RunLog', 'read_log', 'compact_log', 'progress_bar']
 
 # %% ../nbs/92_engineering.ipynb #c43d4232
 class TrainSetupError(ValueError):
@@ -311,12 +311,19 @@ def atomic_link(src, dst) -> Path:
     os.replace(tmp, dst)
     return dst
 
+def read_torch_file(path, error=ValueError):
+    "`torch.load(path)` onto the CPU with weights_only=True; one `error` naming a missing or unreadable file."
+    path = Path(path)
+    if not path.is_file(): raise error(f'checkpoint {path}: file not found')
+    try: return torch.load(path, map_location='cpu', weights_only=True)
+    except Exception as e:
+        raise error(f'checkpoint {path}: not a readable torch checkpoint '
+                    f'({type(e).__name__}: {str(e).splitlines()[0][:200]})') from None
+
 def load_checkpoint(path) -> dict:
     "A bsdual checkpoint, loaded with weights_only=True onto the CPU; clear errors for missing or foreign files."
     path = Path(path)
-    if not path.is_file(): raise FileNotFoundError(f'{path}: checkpoint not found')
-    try: ck = torch.load(path, map_location='cpu', weights_only=True)
-    except Exception as e: raise TrainSetupError(f'{path}: not a loadable checkpoint ({type(e).__name__}: {e})') from None
+    ck = read_torch_file(path, TrainSetupError)
     if not (isinstance(ck, dict) and ck.get('format') == 'bsdual'):      # the authors' .ckpt (lesson 17)
         from bsdual.config import convert_foreign
         try: ck = convert_foreign(ck, path) or ck

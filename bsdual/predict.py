@@ -17,6 +17,7 @@ from .baselines import baseline, BASELINES
 from .reconstruct import point_cloud, write_ply, q_matrix
 from .datasets import read_image, write_kitti_disp, read_calib_txt, read_filestorage
 from .precision import PRECISIONS, resolve_precision
+from .engine import read_torch_file
 
 # %% auto #0
 __all__ = ['KINDS', 'ARCH_KEYS', 'IMAGE_EXTS', 'EVAL_SPLIT', 'CheckpointError', 'load_checkpoint', 'check_preset', 'build_model',
@@ -40,9 +41,7 @@ def _desc(cfg: Config) -> str:
 def load_checkpoint(path) -> tuple[dict, Config]:
     "Read and check a bsdual checkpoint file: (the dict, its Config)."
     path = Path(path)
-    if not path.is_file(): raise CheckpointError(f'checkpoint {path}: file not found')
-    try: ck = torch.load(path, map_location='cpu', weights_only=True)
-    except Exception as e: raise CheckpointError(f'checkpoint {path}: not a readable torch checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200]})') from None
+    ck = read_torch_file(path, CheckpointError)                # bsdual.engine (appendix 92)
     if not (isinstance(ck, dict) and ck.get('format') == 'bsdual'):      # the authors' .ckpt (lesson 17)
         from bsdual.config import convert_foreign
         ck = convert_foreign(ck, path) or ck

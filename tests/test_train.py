@@ -255,3 +255,13 @@ def test_step_functions_equal_the_old_inline_step(tmp_path, stage, kind, over):
     assert all(torch.equal(s0[k], s1[k]) for k in s0)                  # BatchNorm statistics too
     if stage == 'semi' and cfg.aps:
         assert 'self' in r1 and r1['loss'] > r1['full']
+
+
+def test_load_checkpoint_names_a_missing_or_unreadable_file(tmp_path):
+    from bsdual.engine import TrainSetupError, load_checkpoint
+    junk = tmp_path / 'junk.pt'
+    junk.write_bytes(b'not a torch file')
+    with pytest.raises(TrainSetupError, match=r'none\.pt: file not found'):
+        load_checkpoint(tmp_path / 'none.pt')
+    with pytest.raises(TrainSetupError, match=r'junk\.pt: not a readable torch checkpoint'):
+        load_checkpoint(junk)
