@@ -28,7 +28,7 @@ class Conv1x1(nn.Conv2d):
 
 def conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1, relu: bool = True) -> ConvBN:
     "A 2D convolution + BN (+ ReLU), padding k//2 (Table I default)."
-    conv = Conv1x1 if k == 1 and stride > 1 else nn.Conv2d  # the strided 1x1 shortcut: see below
+    conv = Conv1x1 if k == 1 and stride > 1 else nn.Conv2d  # the strided 1x1 shortcut: appendix 90
     layers = [conv(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout)]
     if relu: layers.append(nn.ReLU(inplace=True))
     return ConvBN(*layers)
