@@ -4,7 +4,7 @@
 
 # %% ../nbs/92_engineering.ipynb #7511ecf8
 from __future__ import annotations
-import contextlib, json, math, os, random, time
+import contextlib, errno, json, math, os, random, shutil, time
 from dataclasses import dataclass
 from pathlib import Path
 import numpy as np
@@ -19,9 +19,10 @@ from .datasets import get_dataset
 __all__ = ['DATASETS', 'PLAIN', 'LOG_KEYS', 'TrainSetupError', 'IndexStream', 'EpochItems', 'shard_loader', 'RunData',
            'make_data', 'DistContext', 'resolve_device', 'setup_distributed', 'all_reduce', 'DistBatchNorm',
            'convert_batchnorm', 'allreduce_grads', 'data_parallel', 'zero_touch', 'distribute', 'to_device', 'barrier',
-           'teardown', 'StepRunner', 'atomic_save', 'atomic_link', 'read_torch_file', 'load_checkpoint', 'rng_state',
-           'set_rng_state', 'cpu_state_dict', 'checkpoint_dict', 'save_checkpoint', 'restore_optim', 'check_resume',
-           'RunLog', 'read_log', 'compact_log', 'progress_bar']
+           'teardown', 'StepRunner', 'NonFiniteValue', 'check_outputs', 'nonfinite_grad', 'FirstNonFinite',
+           'DiskFullError', 'saved_size', 'disk_full_error', 'atomic_save', 'atomic_link', 'read_torch_file',
+           'load_checkpoint', 'rng_state', 'set_rng_state', 'cpu_state_dict', 'checkpoint_dict', 'save_checkpoint',
+           'restore_optim', 'check_resume', 'RunLog', 'read_log', 'compact_log', 'progress_bar']
 
 # %% ../nbs/92_engineering.ipynb #c43d4232
 class TrainSetupError(ValueError):
@@ -287,15 +288,125 @@ class StepRunner:
 
 PLAIN = StepRunner()    # one process, float32: part() does nothing, backward() is loss.backward()
 
+# %% ../nbs/92_engineering.ipynb #0d62ea8d
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils import _pytree as pytree
+
+class NonFiniteValue(RuntimeError):
+    "A NaN or infinite output or gradient in a step: `what` ('output', 'gradient') and `term`."
+    def __init__(self, what: str, term: str, value: str = 'nan'):
+        super().__init__(f'non-finite {what} {term}')
+        self.what, self.term, self.value = what, term, value
+
+def _head_maps(out, branch: str = '') -> list:
+    "(name, tensor) of every D and K in a model's outputs: heads [{...}], or one list per branch."
+    if isinstance(out, (tuple, list)) and out and isinstance(out[0], (tuple, list)):
+        return [m for b, heads in zip('ab', out) for m in _head_maps(heads, f'branch {b}, ')]
+    return [(f'{k} ({branch}head {i})', h[k]) for i, h in enumerate(out or [])
+            if isinstance(h, dict) for k in ('D', 'K') if torch.is_tensor(h.get(k))]
+
+def check_outputs(out, part: str = 'the batch'):
+    "Raise NonFiniteValue naming the first non-finite D or K of `out` (a forward's heads)."
+    maps = _head_maps(out)
+    if not maps: return
+    fine = torch.stack([torch.isfinite(t).all() for _, t in maps])
+    if bool(fine.all()): return
+    name = maps[int((~fine).nonzero()[0])][0]
+    raise NonFiniteValue('output', f'{name} of {part}')
+
+def nonfinite_grad(model: nn.Module):
+    "The name of the first parameter whose gradient holds a NaN or an infinity (None: all finite)."
+    named = [(n, p.grad) for n, p in model.named_parameters() if p.grad is not None]
+    if not named: return None
+    norms = torch.stack(torch._foreach_norm([g for _, g in named]))
+    fine = torch.isfinite(norms)
+    return None if bool(fine.all()) else named[int((~fine).nonzero()[0])][0]
+
+class FirstNonFinite(TorchDispatchMode):
+    "Debug mode: remembers the first aten operator (forward or backward) with a non-finite output."
+    def __init__(self):
+        super().__init__()
+        self.first = None
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        if self.first is None:
+            for i, t in enumerate(pytree.tree_leaves(out)):
+                if (torch.is_tensor(t) and t.is_floating_point() and t.numel()
+                        and not bool(torch.isfinite(t).all())):
+                    self.first = f'{func} (output {i}: {list(t.shape)} {t.dtype})'
+                    break
+        return out
+
 # %% ../nbs/92_engineering.ipynb #72197242
+_FULL = {errno.ENOSPC: 'disk full', errno.EDQUOT: 'disk quota exceeded'}
+
+class DiskFullError(OSError):
+    "A file that did not fit on its filesystem; `str()` is one line: file, bytes needed and free."
+    def __str__(self): return str(self.args[0]) if self.args else super().__str__()
+
+class _Counter:
+    "A write-only file that counts the bytes written to it and keeps none."
+    def __init__(self): self.n = 0
+    def write(self, b) -> int:
+        n = memoryview(b).nbytes; self.n += n; return n
+    def flush(self): pass
+
+def saved_size(obj) -> int:
+    "The bytes `torch.save(obj)` writes, counted without keeping them (no copy in memory)."
+    c = _Counter(); torch.save(obj, c); return c.n
+
+def _full_errno(e: BaseException) -> int | None:
+    "ENOSPC or EDQUOT if `e` or an exception it arose from is a full-disk OSError, else None."
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, OSError) and e.errno in _FULL: return e.errno
+        seen.add(id(e)); e = e.__cause__ or e.__context__
+    return None
+
+def _mount(path) -> Path:
+    "The mount point of the filesystem holding `path`."
+    p = Path(path).resolve()
+    while not os.path.ismount(p) and p != p.parent: p = p.parent
+    return p
+
+def _nbytes(n: int) -> str:
+    "A byte count for people: '1,746,836 bytes (1.67 MiB)'."
+    u = next(u for u in (3, 2, 1, 0) if n >= 1024 ** u or u == 0)
+    return f'{n:,} bytes' + (f' ({n / 1024 ** u:.2f} {"KMG"[u - 1]}iB)' if u else '')
+
+def disk_full_error(path, need: int, code: int = errno.ENOSPC, note: str = '') -> DiskFullError:
+    "The one-line error of a `need`-byte file `path` that did not fit on its filesystem."
+    path = Path(path); free = shutil.disk_usage(path.parent).free
+    msg = (f'{_FULL[code]} writing {path}: it needs {_nbytes(need)}, {_nbytes(free)} left on '
+           f'the filesystem at {_mount(path.parent)}')
+    err = DiskFullError(msg + (f'; {note}' if note else ''))
+    err.errno, err.filename, err.needed, err.free = code, str(path), need, free
+    return err
+
+def _save_full(e: BaseException, obj, path, slack: int = 64 * 1024) -> DiskFullError | None:
+    """The `DiskFullError` of a failed `torch.save(obj)` to `path` if the disk is full, else None:
+    ENOSPC/EDQUOT in `e`'s chain, or torch's own write error with less than size + `slack` free."""
+    code = _full_errno(e)
+    if code is None and not isinstance(e, RuntimeError): return None
+    try: need = saved_size(obj)
+    except Exception: return None                                 # `obj` itself cannot be saved
+    if code is None and need + slack <= shutil.disk_usage(path.parent).free: return None
+    kept = f'the previous {path.name} is unchanged' if path.exists() else ''
+    return disk_full_error(path, need, code or errno.ENOSPC, kept)
+
 def atomic_save(obj, path) -> Path:
-    "torch.save to a temporary file, fsync, then os.replace onto `path`."
+    "torch.save to a temporary file, fsync, then os.replace onto `path`; full disk: DiskFullError."
     path = Path(path); path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp')
     try:
         with open(tmp, 'wb') as f:
             torch.save(obj, f); f.flush(); os.fsync(f.fileno())
         os.replace(tmp, path)
+    except (OSError, RuntimeError) as e:
+        if tmp.exists(): tmp.unlink()                             # free the space, then measure it
+        if (full := _save_full(e, obj, path)) is not None: raise full from None
+        raise
     finally:
         if tmp.exists(): tmp.unlink()
     return path
@@ -401,7 +512,13 @@ class RunLog:
         self.f = open(self.path, 'a', encoding='utf-8') if enabled else None
     def write(self, event: str, /, **rec):
         if not self.enabled: return
-        self.f.write(json.dumps({'event': event, 'time': round(time.time(), 3), **rec}) + '\n'); self.f.flush()
+        line = json.dumps({'event': event, 'time': round(time.time(), 3), **rec}) + '\n'
+        try: self.f.write(line); self.f.flush()
+        except OSError as e:
+            if (code := _full_errno(e)) is None: raise
+            with contextlib.suppress(OSError): self.f.close()     # closes, drops the unwritten rest
+            self.f = None
+            raise disk_full_error(self.path, len(line.encode()), code) from None
     def tell(self) -> int: return self.f.tell() if self.enabled else 0
     def close(self):
         if self.f: self.f.close(); self.f = None

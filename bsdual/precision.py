@@ -12,7 +12,8 @@ from .config import ConfigError, PRECISIONS
 
 # %% auto #0
 __all__ = ['cpu_bf16_support', 'cpu_has_bf16', 'PrecisionError', 'Precision', 'resolve_precision', 'autocast_enabled',
-           'autocast_dtype', 'float32_region', 'to_float32', 'keep_float32']
+           'autocast_dtype', 'float32_region', 'to_float32', 'keep_float32', 'shallow_conv3d', 'ShallowConv3dFloat32',
+           'cpu_bf16_autocast']
 
 # %% ../nbs/91_precision.ipynb #faebc1bf
 _DTYPES = {'bf16': torch.bfloat16, 'fp16': torch.float16}
@@ -74,6 +75,7 @@ class Precision:
     def autocast(self):
         "The context that forward passes and losses run in (a no-op for fp32)."
         if not self.enabled: return contextlib.nullcontext()
+        if self.device_type == 'cpu' and self.name == 'bf16': return cpu_bf16_autocast()
         return torch.autocast(self.device_type, dtype=self.dtype)
 
     def grad_scaler(self) -> torch.amp.GradScaler:
@@ -163,3 +165,32 @@ def keep_float32(fn):
         with float32_region(t.device.type):
             return fn(*[to_float32(a) for a in args], **{k: to_float32(v) for k, v in kw.items()})
     return run
+
+# %% ../nbs/91_precision.ipynb #084e0f9e
+def shallow_conv3d(x, w) -> bool:
+    "True for a 3D convolution (input x, weight w) whose input is shallower than its kernel."
+    return x.dim() == 5 and w.dim() == 5 and x.shape[2] < w.shape[2]
+
+def _routed(func, args) -> bool:
+    "Whether this call is a bf16-autocast CPU conv3d with a weight gradient on a shallow input."
+    if func is not torch.nn.functional.conv3d or len(args) < 2: return False
+    x, w = args[0], args[1]
+    return (x.device.type == 'cpu' and torch.is_grad_enabled() and w.requires_grad
+            and autocast_dtype('cpu') == torch.bfloat16 and shallow_conv3d(x, w))
+
+class ShallowConv3dFloat32(torch.overrides.TorchFunctionMode):
+    "Under CPU bf16 autocast: 3D convolutions of inputs shallower than the kernel run in float32."
+    routed = 0                                       # how many calls were routed (for the tests)
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if not _routed(func, args): return func(*args, **kwargs)
+        type(self).routed += 1
+        with float32_region('cpu'):                  # float32 forward, so float32 backward
+            return func(*[to_float32(a) for a in args], **kwargs)
+
+@contextlib.contextmanager
+def cpu_bf16_autocast():
+    "bfloat16 autocast on the CPU, with shallow 3D convolutions in float32 (the oneDNN fault)."
+    with torch.autocast('cpu', dtype=torch.bfloat16), ShallowConv3dFloat32():
+        yield

@@ -356,6 +356,8 @@ def _predict(argv):
     a = predict_parser().parse_args(argv)
     calib = _calib_from_args(a)
     method = _method(a)
+    if isinstance(method, Predictor):                 # once: what ran, and why (lesson 91)
+        print(f'bsdual predict: precision {method.precision}', file=sys.stderr)
     lp, rp = Path(a.left), Path(a.right)
     if lp.is_dir() != rp.is_dir(): raise ValueError(f'LEFT and RIGHT must both be files or both be folders: {lp}, {rp}')
     pairs = folder_pairs(lp, rp) if lp.is_dir() else [(lp.stem, lp, rp)]

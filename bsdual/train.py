@@ -4,7 +4,7 @@
 
 # %% ../nbs/10_training.ipynb #cbdef6c8
 from __future__ import annotations
-import argparse, json, math, os, random, sys, time
+import argparse, contextlib, json, math, os, random, sys, time
 from pathlib import Path
 import numpy as np
 import torch
@@ -22,7 +22,8 @@ from .engine import (TrainSetupError, IndexStream, EpochItems, shard_loader, _mi
                            distribute, to_device, barrier, teardown, _allreduce_mean, _allreduce_sum, atomic_save,
                            atomic_link, load_checkpoint, rng_state, set_rng_state, cpu_state_dict,
                            checkpoint_dict, save_checkpoint, restore_optim, check_resume, RunLog, read_log,
-                           compact_log, progress_bar)
+                           compact_log, progress_bar, DiskFullError, NonFiniteValue, check_outputs,
+                           nonfinite_grad, FirstNonFinite)
 _check_resume = check_resume                   # the older private name, still imported by tests
 
 # %% auto #0
@@ -138,7 +139,9 @@ def unsupervised_loss(out, batch: dict, cfg: Config):
 def warmup_step(net, lab: dict, cfg: Config, kind: str = 'dual', run: StepRunner = PLAIN):
     "Gradients of one supervised step: L_full of each branch (warm-up), or L_value (pre-training)."
     with run.part():                              # autocast; DDP all-reduces the gradients
-        loss, terms = supervised_loss(net(lab['left'], lab['right']), lab, cfg, kind)
+        out = net(lab['left'], lab['right'])
+        check_outputs(out, 'the labelled batch')  # a NaN D or K stops here (appendix 92)
+        loss, terms = supervised_loss(out, lab, cfg, kind)
         run.backward(loss)
     return {'L_value' if kind == 'denet' else 'L_full': loss.item()}, terms
 
@@ -147,12 +150,16 @@ def semi_step(net, lab: dict, unl: list, cfg: Config, run: StepRunner = PLAIN):
     if not (cfg.aps or cfg.acs): unl = []         # supervised ablation: unlabelled data stay unseen
     u = len(unl)
     with run.part(last=u == 0):                   # labelled: both DEnets and both Confnets learn
-        l_full, terms = supervised_loss(net(lab['left'], lab['right']), lab, cfg, 'dual')
+        out = net(lab['left'], lab['right'])
+        check_outputs(out, 'the labelled batch')
+        l_full, terms = supervised_loss(out, lab, cfg, 'dual')
         run.backward(l_full)
     losses = {'L_full': l_full.item()}
     for k, ub in enumerate(unl):                  # unlabelled: teacher D and all K are detached
         with run.part(last=k == u - 1):           # in L_self: only the students' DEnets learn
-            l_self, t = unsupervised_loss(net(ub['left'], ub['right']), ub, cfg)
+            out = net(ub['left'], ub['right'])
+            check_outputs(out, f'unlabelled batch {k}')
+            l_self, t = unsupervised_loss(out, ub, cfg)
             run.backward(l_self / u)              # gradients add up: L_full + mean of the u L_self
         losses['L_self' if u == 1 else f'L_self (unlabelled batch {k})'] = l_self.item()
         for n, v in t.items(): terms[n] = terms.get(n, 0.0) + v / u
@@ -240,9 +247,9 @@ def _record(losses: dict, terms: dict, ctx: DistContext) -> dict:
 class Trainer:
     "Runs the stages of one training run into `out` (see `train`); plumbing from `bsdual.engine`."
     def __init__(self, cfg: Config, out, data: RunData, run: dict, ctx: DistContext,
-                 progress: bool = True, dtype=torch.float32):
+                 progress: bool = True, dtype=torch.float32, debug_nonfinite: bool = False):
         self.cfg, self.out, self.data, self.run, self.ctx = cfg, Path(out), data, run, ctx
-        self.dtype = dtype
+        self.dtype, self.debug_nonfinite, self.first_nonfinite = dtype, debug_nonfinite, None
         self.ckdir = self.out / 'checkpoints'
         self.progress_bar = progress and ctx.main
         self.precision = resolve_precision(cfg.precision, ctx.device, dtype, cfg)   # lesson 91
@@ -303,9 +310,18 @@ class Trainer:
         net, run = self.ddp or model, StepRunner(self.precision, scaler, self.ddp)
         to = lambda b: to_device(b, self.ctx.device, self.dtype)
         lab, unl = to(lab), [to(b) for b in unl]
-        if stage == 'semi': losses, terms = semi_step(net, lab, unl, self.cfg, run)
-        else: losses, terms = warmup_step(net, lab, self.cfg, kind, run)
-        return _record(losses, terms, self.ctx)
+        watch = FirstNonFinite() if self.debug_nonfinite else contextlib.nullcontext()
+        try:
+            with watch:                                       # --debug-nonfinite: every operator
+                if stage == 'semi': losses, terms = semi_step(net, lab, unl, self.cfg, run)
+                else: losses, terms = warmup_step(net, lab, self.cfg, kind, run)
+            rec = _record(losses, terms, self.ctx)
+            bad = None if '_bad' in rec or scaler.is_enabled() else nonfinite_grad(model)
+            if bad: rec = {'_bad': (f'of {bad}', 'nan', 'gradient')}
+        except NonFiniteValue as e:                           # a NaN D or K, before the losses
+            rec = {'_bad': (e.term, e.value, e.what)}
+        self.first_nonfinite = getattr(watch, 'first', None)
+        return rec
 
     def checkpoint(self, kind, model, opt, sched, scaler, progress: dict, stage_file=None):
         "Write last.pt (and `stage_file`) atomically on process 0, then log it."
@@ -319,17 +335,21 @@ class Trainer:
         barrier(self.ctx)
 
     def _stop(self, rec, stage, epoch, k):
-        "Log a non-finite loss and raise NonFiniteLossError (before the optimiser step)."
-        name, v = rec['_bad']
+        "Log a non-finite loss, output or gradient; raise NonFiniteLossError (before Adam's step)."
+        name, v, what = (*rec['_bad'], 'loss')[:3]
         last = self.ckdir / 'last.pt'
         g = self.global_step
+        first = ''
+        if self.debug_nonfinite:
+            first = (f' First non-finite value: {self.first_nonfinite}.' if self.first_nonfinite
+                     else ' No operator of this step produced it (its input was non-finite).')
         if self.log:
             self.log.write('nan', stage=stage, epoch=epoch, step=k, global_step=g, loss=name,
-                           value=str(v))
-        raise NonFiniteLossError(f'non-finite loss {name} = {v} in stage {stage!r}, epoch {epoch}, '
+                           what=what, value=str(v), first=self.first_nonfinite)
+        raise NonFiniteLossError(f'non-finite {what} {name} = {v} in stage {stage!r}, epoch {epoch}, '
                                  f'step {k} (global step {g}); stopped before the optimiser step. '
                                  + (f'Last good checkpoint: {last}' if last.exists()
-                                    else 'No checkpoint was written yet.'))
+                                    else 'No checkpoint was written yet.') + first)
 
     def run_stage(self, stage: str, model: nn.Module, resume_ck: dict | None = None) -> nn.Module:
         "Train `model` through `stage` (from a checkpoint of that stage when `resume_ck` is given)."
@@ -375,7 +395,7 @@ class Trainer:
 def train(cfg: Config, out, data: str = 'synthetic', root=None, unlabelled_root=None, stages=STAGES,
           single: bool = False, resume: bool = False, init=None, device=None, pretrain_data: str = 'synthetic',
           pretrain_root=None, seeds=None, progress: bool = True, val_split='auto', fold=None, dtype=torch.float32,
-          unlabelled_data=None, unlabelled_kw=None) -> dict:
+          unlabelled_data=None, unlabelled_kw=None, debug_nonfinite: bool = False) -> dict:
     "Run the protocol's `stages` into the folder `out`; returns {'model', 'log', 'history', 'global_step'}."
     stages = parse_stages(stages, single)
     seeds = branch_seeds(cfg.seed) if seeds is None else tuple(int(s) for s in seeds)
@@ -409,13 +429,14 @@ def train(cfg: Config, out, data: str = 'synthetic', root=None, unlabelled_root=
             raise TrainSetupError(f'--out {out}: already holds a run (log.jsonl / checkpoints); pass --resume to continue it or choose a new folder')
         if ctx.main: out.mkdir(parents=True, exist_ok=True)
         barrier(ctx)
-        return _run(cfg, out, rd, run, ctx, stages, init_ck, ck, progress, dtype)
+        return _run(cfg, out, rd, run, ctx, stages, init_ck, ck, progress, dtype, debug_nonfinite)
     finally:
         teardown(ctx)
 
-def _run(cfg, out, rd, run, ctx, stages, init_ck, ck, progress, dtype) -> dict:
+def _run(cfg, out, rd, run, ctx, stages, init_ck, ck, progress, dtype, debug=False) -> dict:
     "The stage loop of `train` (after all checks)."
-    t = Trainer(cfg, out, rd, run, ctx, progress, dtype)
+    t = Trainer(cfg, out, rd, run, ctx, progress, dtype, debug)
+    if ctx.main: print(f'bsdual train: precision {t.precision}', file=sys.stderr)   # once
     single, seeds = run['single'], tuple(run['seeds'])
     random.seed(cfg.seed); np.random.seed(cfg.seed); torch.manual_seed(cfg.seed)
     if ck is not None and ctx.main:
@@ -488,6 +509,8 @@ def train_parser() -> argparse.ArgumentParser:
     g.add_argument('--resume', action='store_true', help='continue the run in --out from checkpoints/last.pt (settings from the checkpoint)')
     g.add_argument('--device', default=None, help='auto | cpu | cuda | cuda:N | ... [default: auto; cuda:LOCAL_RANK under torchrun]')
     g.add_argument('--no-progress', action='store_true', help='no tqdm progress bars')
+    g.add_argument('--debug-nonfinite', action='store_true',
+                   help='on a NaN/inf stop, name the first operator that produced it (slow)')
     add_config_args(p)
     return p
 
@@ -522,9 +545,12 @@ def train_main(argv=None) -> int:
                     pretrain_root=run['pretrain_root'], seeds=seeds, progress=not a.no_progress,
                     val_split=None if run['val_split'] == 'none' else run['val_split'], fold=run['fold'],
                     unlabelled_data=run['unlabelled_data'],
-                    unlabelled_kw=saved['run'].get('unlabelled_kw') if saved else None)
+                    unlabelled_kw=saved['run'].get('unlabelled_kw') if saved else None,
+                    debug_nonfinite=a.debug_nonfinite)
     except NonFiniteLossError as e:
         print(f'bsdual train: stopped: {e}', file=sys.stderr); return 3
+    except DiskFullError as e:
+        print(f'bsdual train: stopped: {e}', file=sys.stderr); return 4
     except (ConfigError, TrainSetupError, FileNotFoundError) as e:
         p.error(str(e))
     if res and res['history']: print(json.dumps({'model': str(res['model']), 'final': res['history'][-1]}))

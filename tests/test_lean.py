@@ -10,6 +10,7 @@ from bsdual.features import conv_bn
 from bsdual.config import load_preset
 from bsdual.confnet import Branch
 from bsdual.denet import DEnet
+from bsdual.precision import resolve_precision
 
 
 @pytest.fixture(autouse=True)
@@ -201,18 +202,21 @@ def test_unused_graph_leaves_nothing_alive():
             assert counts[-1] == counts[1], (lean, counts)
 
 
+@pytest.mark.parametrize('precision', ['fp32', 'bf16'])
 @pytest.mark.parametrize('recompute', [False, True])
-def test_lean_training_under_bf16_autocast_is_bit_identical_to_plain(recompute):
-    """Under bfloat16 autocast (emulated where the CPU lacks it) the lean layers call BatchNorm's mixed-type
-    kernel and recompute its output with the same float32 arithmetic and one rounding: outputs, every
-    gradient and the running statistics equal plain PyTorch's under the same autocast, bit for bit."""
+def test_lean_training_is_bit_identical_to_plain_at_each_precision(recompute, precision):
+    """At float32 and under bsdual's bfloat16 autocast (emulated where the CPU lacks it; with lesson 91's
+    float32 route for the shallow 3D convolutions that oneDNN gets wrong on some CPUs) the lean layers
+    call BatchNorm's own kernels and recompute its output with the same arithmetic and one rounding:
+    outputs, every gradient and the running statistics equal plain PyTorch's, bit for bit. No
+    tolerance: the two paths run the same operators in the same order."""
     cfg = load_preset('micro', recompute_features=recompute)
     torch.manual_seed(0)
     lean_m = use_fast(Branch(cfg).train())
     plain_m = use_fast(Branch(cfg).train())             # lean_bn(False) below: BatchNorm's own forward
     plain_m.load_state_dict(lean_m.state_dict())
     l, r = _pair(cfg, dtype=torch.float32)
-    with torch.autocast('cpu', dtype=torch.bfloat16):
+    with resolve_precision(precision, 'cpu', emulate=True).autocast():
         h1, g1, b1 = _grads_and_stats(lean_m, l, r, True)
         h2, g2, b2 = _grads_and_stats(plain_m, l, r, False)
     assert h1[0]['D'].dtype == torch.float32                        # the heads run in float32 (lesson 91)
@@ -253,7 +257,7 @@ def test_plain_modules_under_bf16_autocast_stay_close_to_the_fast_path():
     fast_m = use_fast(Branch(cfg).train())
     fast_m.load_state_dict(plain_m.state_dict())
     l, r = _pair(cfg, dtype=torch.float32)
-    with torch.autocast('cpu', dtype=torch.bfloat16):
+    with resolve_precision('bf16', 'cpu', emulate=True).autocast():
         h1, g1, _ = _grads_and_stats(fast_m, l, r, True)
         h2, g2, _ = _grads_and_stats(plain_m, l, r, True)
     assert h2[0]['D'].dtype == h2[0]['P'].dtype == torch.float32

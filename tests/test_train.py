@@ -1,5 +1,5 @@
 """bsdual.train: exact resume after a real SIGKILL, NaN stop, checkpoints, CLI errors (micro preset, CPU)."""
-import json, os, signal, subprocess, sys, time
+import json, os, re, signal, subprocess, sys, time
 from pathlib import Path
 import pytest
 import torch
@@ -123,6 +123,58 @@ def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
     assert not (tmp_path / 'run' / 'model.pt').exists()
     nan = _events(tmp_path / 'run', 'nan')
     assert len(nan) == 1 and nan[0]['loss'] == 'L_self' and nan[0]['stage'] == 'semi'
+
+
+def test_nan_confidence_is_one_clear_error_not_a_bce_crash(tmp_path, monkeypatch):
+    "A NaN K (Confnet's output) stops the run naming K, its branch and head, before the BCE sees it."
+    import bsdual.train as T
+    from bsdual.config import load_preset
+    from bsdual.fast import FastConfnet
+    real, calls = FastConfnet.forward, {'n': 0}
+    def poisoned(self, C):
+        calls['n'] += 1
+        K = real(self, C)
+        return K * float('nan') if calls['n'] > 30 else K     # after a few steps
+    monkeypatch.setattr(FastConfnet, 'forward', poisoned)
+    with pytest.raises(T.NonFiniteLossError) as e:
+        T.train(load_preset('micro', checkpoint_every=2, semi_epochs=2), tmp_path / 'run', progress=False)
+    msg = str(e.value)
+    assert re.search(r"non-finite output K \(branch [ab], head [123]\) of the (labelled|unlabelled) "
+                     r"batch.* = nan in stage '\w+', epoch \d+, step \d+", msg), msg
+    assert 'between 0 and 1' not in msg
+    ck = torch.load(tmp_path / 'run' / 'checkpoints' / 'last.pt', weights_only=True)
+    assert all(torch.isfinite(v).all() for v in ck['model'].values() if v.is_floating_point())
+    nan = _events(tmp_path / 'run', 'nan')
+    assert len(nan) == 1 and nan[0]['what'] == 'output'
+
+
+def test_nan_gradient_stops_before_adam_and_debug_names_the_operator(tmp_path, monkeypatch):
+    """A finite loss with a NaN gradient (d sqrt(z)/dz at z = 0, times 0) stops before the optimiser step
+    would write NaN into the weights; --debug-nonfinite names the first operator that made a NaN."""
+    import bsdual.train as T
+    from bsdual.config import load_preset
+    real, calls = T.self_loss, {'n': 0}
+    def poisoned(ha, hb, *a, **kw):
+        calls['n'] += 1
+        l, t = real(ha, hb, *a, **kw)
+        if calls['n'] < 3: return l, t
+        D = hb[-1]['D']
+        return l + (D - D.detach()).square().sum().sqrt(), t  # + 0 in value, NaN in gradient
+    monkeypatch.setattr(T, 'self_loss', poisoned)
+    with pytest.raises(T.NonFiniteLossError) as e:
+        T.train(load_preset('micro', checkpoint_every=2, semi_epochs=2), tmp_path / 'run',
+                progress=False, debug_nonfinite=True)
+    msg = str(e.value)
+    print(msg)
+    assert "non-finite gradient of b.denet." in msg and "stage 'semi'" in msg and 'step 2' in msg
+    assert 'First non-finite value: aten.' in msg
+    ck = torch.load(tmp_path / 'run' / 'checkpoints' / 'last.pt', weights_only=True)
+    assert ck['progress']['global_step'] == 6
+    assert all(torch.isfinite(v).all() for v in ck['model'].values() if v.is_floating_point())
+    r = _cli('--out', str(tmp_path / 'cli'), '--preset', 'micro', '--no-progress', '--pretrain-epochs',
+             '0', '--warmup-epochs', '0', '--semi-epochs', '0', '--debug-nonfinite', check=False)
+    assert r.returncode == 0, r.stderr                       # the flag exists and runs
+    assert r.stderr.splitlines()[0].startswith('bsdual train: precision ')
 
 
 def test_single_branch_baseline(tmp_path):
