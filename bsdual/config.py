@@ -77,6 +77,12 @@ class Config:
     adaptive_acs: bool = _f(True, 'rho = 1/(2-K) in ACS (False: static SCS, rho = 1)')
     bidirectional: bool = _f(True, 'both A->B and B->A (False: A->B only)')
     dist_loss: bool = _f(True, 'use L_dist (joint DEnet+Confnet training; False: separate)')
+    # controls of the semi-supervised claim (lesson 15): not in the paper
+    teacher: str = _f('other', "who teaches a branch in L_self: 'other' (the other branch: the paper) or "
+                      "'ema' (its own exponential moving average: the mean-teacher control)")
+    ema_decay: float = _f(0.99, "teacher = 'ema': weight of the old teacher in each step's average")
+    unlabelled_bn: bool = _f(False, 'with aps and acs off: forward the unlabelled batches in train mode, '
+                             'no loss, so BN statistics see them as the dual branch does (AdaBN control)')
     # reflective mask
     mask_reflective: bool = _f(True, 'mask reflective pixels out of every loss')
     reflect_sat: float = _f(0.1, 'reflective if HSV saturation is below this ...')
@@ -208,6 +214,8 @@ def validate(c: Config, source: str = 'override') -> Config:
     _check(c.lr > 0, 'lr', 'must be > 0', source)
     _check(c.confnet_input in ('nll', 'cost'), 'confnet_input', f"{c.confnet_input!r}: choose nll or cost", source)
     _check(c.confnet_init in ('default', 'neutral'), 'confnet_init', f"{c.confnet_init!r}: choose default or neutral", source)
+    _check(c.teacher in ('other', 'ema'), 'teacher', f"{c.teacher!r}: choose other or ema", source)
+    _check(0.0 <= c.ema_decay < 1.0, 'ema_decay', f'{c.ema_decay}: must be in [0, 1)', source)
     _check(c.cpu_heap in ('retain', 'system'), 'cpu_heap',
            f"{c.cpu_heap!r}: choose retain or system", source)
     _check(c.cost_head in ('table1', 'release'), 'cost_head', f"{c.cost_head!r}: choose table1 or release", source)

@@ -4,7 +4,7 @@
 
 # %% ../nbs/10_training.ipynb #cbdef6c8
 from __future__ import annotations
-import argparse, contextlib, json, math, os, random, sys, time
+import argparse, contextlib, copy, json, math, os, random, sys, time
 from pathlib import Path
 import numpy as np
 import torch
@@ -28,8 +28,9 @@ _check_resume = check_resume                   # the older private name, still i
 
 # %% auto #0
 __all__ = ['STAGES', 'NonFiniteLossError', 'parse_stages', 'HalvingLR', 'branch_seeds', 'build_model', 'from_denet', 'loss_mask',
-           'pretrain_loss', 'per_sample', 'supervised_loss', 'unsupervised_loss', 'warmup_step', 'semi_step',
-           'evaluate', 'Trainer', 'train', 'train_parser', 'train_main', 'plot_training', 'plot_stages']
+           'pretrain_loss', 'per_sample', 'supervised_loss', 'unsupervised_loss', 'warmup_step', 'semi_step', 'bn_sees',
+           'teacher_loss', 'ema_update', 'evaluate', 'Trainer', 'train', 'train_parser', 'train_main', 'plot_training',
+           'plot_stages']
 
 # %% ../nbs/10_training.ipynb #40137c57
 STAGES = ('pretrain', 'warmup', 'semi')
@@ -145,9 +146,11 @@ def warmup_step(net, lab: dict, cfg: Config, kind: str = 'dual', run: StepRunner
         run.backward(loss)
     return {'L_value' if kind == 'denet' else 'L_full': loss.item()}, terms
 
-def semi_step(net, lab: dict, unl: list, cfg: Config, run: StepRunner = PLAIN):
+def semi_step(net, lab: dict, unl: list, cfg: Config, run: StepRunner = PLAIN, teachers=None):
     "Gradients of one semi-supervised step: L_full on the labelled batch, L_self on the unlabelled."
-    if not (cfg.aps or cfg.acs): unl = []         # supervised ablation: unlabelled data stay unseen
+    seen = []
+    if not (cfg.aps or cfg.acs):                  # supervised ablation: no L_self ...
+        seen, unl = (unl if cfg.unlabelled_bn else []), []   # ... BN may still see them (below)
     u = len(unl)
     with run.part(last=u == 0):                   # labelled: both DEnets and both Confnets learn
         out = net(lab['left'], lab['right'])
@@ -155,15 +158,40 @@ def semi_step(net, lab: dict, unl: list, cfg: Config, run: StepRunner = PLAIN):
         l_full, terms = supervised_loss(out, lab, cfg, 'dual')
         run.backward(l_full)
     losses = {'L_full': l_full.item()}
+    if seen: bn_sees(net, seen, run)              # the AdaBN control (below)
     for k, ub in enumerate(unl):                  # unlabelled: teacher D and all K are detached
         with run.part(last=k == u - 1):           # in L_self: only the students' DEnets learn
             out = net(ub['left'], ub['right'])
             check_outputs(out, f'unlabelled batch {k}')
-            l_self, t = unsupervised_loss(out, ub, cfg)
+            if teachers is None: l_self, t = unsupervised_loss(out, ub, cfg)
+            else: l_self, t = teacher_loss(out, teachers, ub, cfg)    # the mean-teacher control
             run.backward(l_self / u)              # gradients add up: L_full + mean of the u L_self
         losses['L_self' if u == 1 else f'L_self (unlabelled batch {k})'] = l_self.item()
         for n, v in t.items(): terms[n] = terms.get(n, 0.0) + v / u
     return losses, terms
+
+# %% ../nbs/10_training.ipynb #a7253da8
+def bn_sees(net, batches, run: StepRunner = PLAIN):
+    "Forward `batches` in train mode without gradients: only BatchNorm's running statistics change."
+    with torch.no_grad():
+        for b in batches:
+            with run.part(): net(b['left'], b['right'])
+
+def teacher_loss(out, teachers, batch: dict, cfg: Config):
+    "L_self of each branch from its own teacher: T_a -> A plus T_b -> B (APS + ACS, one direction)."
+    with torch.no_grad():
+        t_a, t_b = (t(batch['left'], batch['right']) for t in teachers)
+    one_way = cfg.replace(bidirectional=False)                    # teacher (A) -> student (B) only
+    l_a, terms_a = unsupervised_loss((t_a, out[0]), batch, one_way)
+    l_b, terms_b = unsupervised_loss((t_b, out[1]), batch, one_way)
+    return l_a + l_b, {k: v + terms_b[k] for k, v in terms_a.items()}
+
+@torch.no_grad()
+def ema_update(teachers, students, decay: float):
+    "theta_T <- decay theta_T + (1 - decay) theta for each (teacher, student); buffers copied."
+    for t, s in zip(teachers, students):
+        for pt, ps in zip(t.parameters(), s.parameters()): pt.lerp_(ps, 1.0 - decay)
+        for bt, bs in zip(t.buffers(), s.buffers()): bt.copy_(bs)
 
 # %% ../nbs/10_training.ipynb #6470ed25
 def _metrics(pred, gt, keep) -> tuple[float, float]:
@@ -250,6 +278,7 @@ class Trainer:
                  progress: bool = True, dtype=torch.float32, debug_nonfinite: bool = False):
         self.cfg, self.out, self.data, self.run, self.ctx = cfg, Path(out), data, run, ctx
         self.dtype, self.debug_nonfinite, self.first_nonfinite = dtype, debug_nonfinite, None
+        self.teachers = None                                          # teacher = ema: the semi stage's
         self.ckdir = self.out / 'checkpoints'
         self.progress_bar = progress and ctx.main
         self.precision = resolve_precision(cfg.precision, ctx.device, dtype, cfg)   # lesson 91
@@ -313,7 +342,7 @@ class Trainer:
         watch = FirstNonFinite() if self.debug_nonfinite else contextlib.nullcontext()
         try:
             with watch:                                       # --debug-nonfinite: every operator
-                if stage == 'semi': losses, terms = semi_step(net, lab, unl, self.cfg, run)
+                if stage == 'semi': losses, terms = semi_step(net, lab, unl, self.cfg, run, self.teachers)
                 else: losses, terms = warmup_step(net, lab, self.cfg, kind, run)
             rec = _record(losses, terms, self.ctx)
             bad = None if '_bad' in rec or scaler.is_enabled() else nonfinite_grad(model)
@@ -329,10 +358,20 @@ class Trainer:
             p = {**progress, 'global_step': self.global_step}
             ck = checkpoint_dict(kind, self.cfg, model, opt, sched, scaler, p, self.run,
                                  self.log.tell(), self.history)
+            if self.teachers: ck['teachers'] = [cpu_state_dict(t) for t in self.teachers]
             save_checkpoint(self.ckdir, ck, stage_file)
             last = str(self.ckdir / 'last.pt')
             self.log.write('checkpoint', path=last, global_step=self.global_step, **progress)
         barrier(self.ctx)
+
+    def make_teachers(self, stage, kind, model, resume_ck=None):
+        "teacher = ema, semi stage: EMA copies of both branches (from the checkpoint on resume)."
+        c = self.cfg
+        if not (stage == 'semi' and kind == 'dual' and c.teacher == 'ema' and (c.aps or c.acs)):
+            return None
+        ts = [copy.deepcopy(b).requires_grad_(False) for b in (model.a, model.b)]
+        for t, sd in zip(ts, (resume_ck or {}).get('teachers', [])): t.load_state_dict(sd)
+        return ts
 
     def _stop(self, rec, stage, epoch, k):
         "Log a non-finite loss, output or gradient; raise NonFiniteLossError (before Adam's step)."
@@ -359,6 +398,7 @@ class Trainer:
         spe, at = self.steps_per_epoch(stage), lambda **p: {'stage': stage, **p}
         opt, sched, scaler = self.make_optim(model, epochs * spe)
         e0, k0 = restore_optim(opt, sched, scaler, resume_ck) if resume_ck is not None else (0, 0)
+        self.teachers = self.make_teachers(stage, kind, model, resume_ck)
         streams = self.streams(stage)
         for epoch in range(e0, epochs):
             first = k0 if epoch == e0 else 0
@@ -371,6 +411,7 @@ class Trainer:
                     self._stop(rec, stage, epoch, k)
                 lr = opt.param_groups[0]['lr']                      # the lr this step uses
                 scaler.step(opt); scaler.update(); sched.step()
+                if self.teachers: ema_update(self.teachers, (model.a, model.b), cfg.ema_decay)
                 self.global_step += 1
                 if self.log:
                     g = self.global_step
@@ -386,6 +427,7 @@ class Trainer:
                 rec = {'stage': stage, 'epoch': epoch, 'global_step': self.global_step, **ev}
                 self.history.append(rec)
                 if self.log: self.log.write('epoch', **rec)
+        self.teachers = None
         done = at(stage_done=True, epoch=epochs, step=0)
         self.checkpoint(kind, model, None, None, None, done, f'{stage}.pt')
         if self.log: self.log.write('stage_end', stage=stage, global_step=self.global_step)

@@ -14,8 +14,8 @@ from bsdual.train import Trainer, train
 OFFERED = ['auto', 'fp32'] + (['bf16'] if cpu_has_bf16() else [])
 
 
-def _cfg(precision):
-    return load_preset('micro', precision=precision, checkpoint_every=2, semi_epochs=2)
+def _cfg(precision, **kw):
+    return load_preset('micro', precision=precision, checkpoint_every=2, semi_epochs=2, **kw)
 
 
 def _model(out):
@@ -49,10 +49,11 @@ def test_two_identical_runs_give_bit_identical_weights(tmp_path, precision):
     print(precision, _digest(wa))
 
 
-@pytest.mark.parametrize('precision', OFFERED)
-def test_resume_after_an_interruption_is_bit_identical(tmp_path, monkeypatch, precision):
-    "Interrupted mid-stage (semi, after its checkpoint at global step 6), resumed: the same weights."
-    train(_cfg(precision), tmp_path / 'ref', progress=False)
+@pytest.mark.parametrize('precision,arm', [(p, {}) for p in OFFERED] + [('fp32', {'teacher': 'ema'})])
+def test_resume_after_an_interruption_is_bit_identical(tmp_path, monkeypatch, precision, arm):
+    """Interrupted mid-stage (semi, after its checkpoint at global step 6), resumed: the same weights
+    (also with the mean-teacher control, whose EMA teachers travel in the checkpoint)."""
+    train(_cfg(precision, **arm), tmp_path / 'ref', progress=False)
     real, calls = Trainer.step, {'n': 0}
 
     def interrupted(self, *a, **kw):
@@ -61,9 +62,10 @@ def test_resume_after_an_interruption_is_bit_identical(tmp_path, monkeypatch, pr
         return real(self, *a, **kw)
     monkeypatch.setattr(Trainer, 'step', interrupted)
     with pytest.raises(KeyboardInterrupt):
-        train(_cfg(precision), tmp_path / 'run', progress=False)
+        train(_cfg(precision, **arm), tmp_path / 'run', progress=False)
     monkeypatch.setattr(Trainer, 'step', real)
     ck = torch.load(tmp_path / 'run' / 'checkpoints' / 'last.pt', weights_only=True)
     assert ck['progress']['global_step'] == 6 and ck['progress']['stage'] == 'semi'
-    train(_cfg(precision), tmp_path / 'run', progress=False, resume=True)
+    assert ('teachers' in ck) == bool(arm)
+    train(_cfg(precision, **arm), tmp_path / 'run', progress=False, resume=True)
     assert not _differ(_model(tmp_path / 'ref'), _model(tmp_path / 'run'))
