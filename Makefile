@@ -9,7 +9,7 @@ BIN := $(VENV)/bin
 TORCH ?= torch==2.13.0
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
-.PHONY: demo test test-logs lab docs docs-quarto venv dev drift nbtest pytest docs-check clean
+.PHONY: demo test test-logs cpu-info lab docs docs-quarto venv dev drift nbtest pytest docs-check clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -34,7 +34,7 @@ demo: venv
 ## Every test: export drift, every notebook, pytest, the docs build and its browser check. The last
 ## line says which checks were skipped and why (never "all checks passed" after a skipped one).
 LOGS := .test-logs
-test: dev test-logs drift nbtest pytest docs-check
+test: dev test-logs cpu-info drift nbtest pytest docs-check
 	@skips=$$(grep -h '^SKIPPED' $(LOGS)/*.log 2>/dev/null || true); \
 	if [ -n "$$skips" ]; then echo "$$skips"; \
 	  echo "make test: the checks that ran passed, but some were SKIPPED (above, with why):"; \
@@ -43,6 +43,15 @@ test: dev test-logs drift nbtest pytest docs-check
 
 test-logs:
 	@rm -rf $(LOGS); mkdir -p $(LOGS)
+
+## Which CPU ran the tests, and what `--precision auto` picks on it (lesson 91): first in the log.
+cpu-info: dev
+	@mkdir -p $(LOGS)
+	@$(BIN)/python -c "import platform; from bsdual.precision import cpu_bf16_support, resolve_precision; \
+	name = next((l.split(':', 1)[1].strip() for l in open('/proc/cpuinfo') if l.startswith('model name')), \
+	platform.processor()) if platform.system() == 'Linux' else platform.processor(); \
+	print('CPU:', name, cpu_bf16_support()); print('precision auto:', resolve_precision('auto', 'cpu'))" \
+	  | tee $(LOGS)/cpu.log
 
 drift: dev
 	@bash tools/check_drift.sh

@@ -13,8 +13,11 @@ from .experiments import train_base, _train, benchmark, parse_seeds, unlabelled_
 from .metrics import disparity_metrics
 
 # %% auto #0
-__all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'N_BINS', 'study_config', 'reliability', 'score_model', 'teacher_quality',
-           'code_commit', 'run_seed', 'claim_parser', 'claim_main']
+__all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'N_BINS', 'ENDPOINTS', 'PRIMARY', 'REFERENCE', 'ARM_LABELS', 'REGIME_LABELS',
+           'study_config', 'reliability', 'score_model', 'teacher_quality', 'code_commit', 'run_seed', 'sign_flip_test',
+           'bootstrap_ci', 'holm', 'spearman', 'pick_metrics', 'ece', 'seed_endpoints', 'decide', 'compare', 'collect',
+           'claim_table', 'pick_table', 'teacher_table', 'claim_sentence', 'reliability_figure', 'results_markdown',
+           'readme_summary', 'write_results', 'load_results', 'report_markdown', 'claim_parser', 'claim_main']
 
 # %% ../nbs/95_claim.ipynb #a2c15ae4
 ARMS = {
@@ -129,6 +132,270 @@ def run_seed(out, regime: str, seed: int, arms=tuple(ARMS), semi_epochs=None, pr
     (root / 'scores.json').write_text(json.dumps(res, indent=1))
     return res
 
+# %% ../nbs/95_claim.ipynb #50f79622
+def sign_flip_test(diffs) -> float:
+    "Exact two-sided sign-flip (paired permutation) p-value of the mean of `diffs` (n <= 20)."
+    d = np.asarray(diffs, np.float64)
+    n = d.size
+    if n == 0 or n > 20: raise ValueError(f'sign_flip_test: needs 1..20 differences, got {n}')
+    signs = np.array(list(itertools.product((1.0, -1.0), repeat=n)))      # [2^n, n]
+    obs = abs(d.sum())
+    return float(np.mean(np.abs(signs @ d) >= obs - 1e-12 * max(1.0, obs)))
+
+def bootstrap_ci(diffs, n_boot: int = 10000, level: float = 0.95, seed: int = 0) -> tuple:
+    "Percentile bootstrap CI of the mean of `diffs` (seeds resampled with replacement)."
+    d = np.asarray(diffs, np.float64)
+    g = np.random.default_rng(seed)
+    means = d[g.integers(0, d.size, (n_boot, d.size))].mean(1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+def holm(pvals: dict) -> dict:
+    "Holm's step-down adjusted p-values of a family {name: p}."
+    order = sorted(pvals, key=pvals.get)
+    m, run, out = len(order), 0.0, {}
+    for i, k in enumerate(order):
+        run = max(run, min(1.0, (m - i) * pvals[k]))
+        out[k] = run
+    return out
+
+# %% ../nbs/95_claim.ipynb #9f18c37c
+def spearman(x, y) -> float:
+    "Spearman rank correlation of x and y (NaN if either is constant)."
+    from scipy.stats import spearmanr
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0: return math.nan
+    return float(spearmanr(x, y).statistic)
+
+def pick_metrics(rows: list) -> dict:
+    "Regret of the mean-K pick and of the best constant pick, accuracy, ties, Spearman (one model)."
+    a, b = (np.array([r[f'mae_{k}'] for r in rows]) for k in 'ab')
+    pick, oracle = np.array([r['mae_pick'] for r in rows]), np.minimum(a, b)
+    ka, kb = (np.array([r[f'kbar_{k}'] for r in rows]) for k in 'ab')
+    const = a if a.mean() <= b.mean() else b
+    decided = a != b
+    right = (pick == oracle) & decided
+    return {'regret': float((pick - oracle).mean()), 'regret_constant': float((const - oracle).mean()),
+            'constant': 'A' if a.mean() <= b.mean() else 'B',
+            'accuracy': float(right.sum() / max(decided.sum(), 1)),
+            'constant_accuracy': float(((const == oracle) & decided).sum() / max(decided.sum(), 1)),
+            'picked_a': int(sum(r['pick'] == 0 for r in rows)), 'k_ties': int((ka == kb).sum()),
+            'mae_ties': int((~decided).sum()), 'spearman': spearman(ka - kb, b - a)}
+
+def ece(rel: dict) -> float:
+    "Expected calibration error of K from a reliability table {'count', 'correct', 'k_sum'}."
+    n, c, k = (np.asarray(rel[x], np.float64) for x in ('count', 'correct', 'k_sum'))
+    keep = n > 0
+    return float((np.abs(c[keep] - k[keep]) / n.sum()).sum())
+
+# %% ../nbs/95_claim.ipynb #57608cfd
+ENDPOINTS = {'branch_mae': 'branch MAE (px)', 'branch_out3': 'branch >3 px (%)',
+             'pick_mae': 'MAE of the pick (px)', 'avg_mae': 'MAE of (D_a + D_b)/2 (px)',
+             'oracle_mae': 'MAE of the oracle pick (px)'}
+PRIMARY, REFERENCE = 'branch_mae', 'dual'
+
+def seed_endpoints(arm: dict) -> dict:
+    "The endpoints of one arm in one seed: means over its test pairs."
+    rows = arm['rows']
+    m = lambda f: float(np.mean([f(r) for r in rows]))
+    return {'branch_mae': m(lambda r: (r['mae_a'] + r['mae_b']) / 2),
+            'branch_out3': m(lambda r: (r['out3_a'] + r['out3_b']) / 2),
+            'pick_mae': m(lambda r: r['mae_pick']), 'avg_mae': m(lambda r: r['mae_avg']),
+            'oracle_mae': m(lambda r: r['mae_oracle']), 'mae_a': m(lambda r: r['mae_a']),
+            'mae_b': m(lambda r: r['mae_b'])}
+
+def decide(mean: float, p_holm: float, alpha: float = 0.05) -> str:
+    "The pre-registered decision for dual - control: beats, loses to, or no detectable difference."
+    if p_holm < alpha: return 'dual better' if mean < 0 else 'dual worse'
+    return 'no detectable difference'
+
+def compare(per_seed: dict, arms, endpoint: str, ref: str = REFERENCE) -> dict:
+    "ref - arm per seed for each arm: diffs, mean, CI, sign-flip p, Holm p over `arms`, decision."
+    seeds = sorted(per_seed, key=int)
+    out = {}
+    for a in arms:
+        d = [per_seed[s][ref][endpoint] - per_seed[s][a][endpoint] for s in seeds]
+        out[a] = {'diffs': d, 'mean': float(np.mean(d)), 'ci': bootstrap_ci(d),
+                  'p': sign_flip_test(d), 'better_in': int(sum(x < 0 for x in d))}
+    adj = holm({a: out[a]['p'] for a in arms})
+    for a in arms:
+        out[a]['p_holm'] = adj[a]
+        out[a]['decision'] = decide(out[a]['mean'], adj[a])
+    return out
+
+def collect(runs, regime: str) -> dict:
+    "Every seed's scores of `regime` in `runs` -> the regime's result dict (see above)."
+    files = sorted(Path(runs, regime).glob('seed-*/scores.json'), key=lambda f: int(f.parent.name[5:]))
+    if not files: raise FileNotFoundError(f'{Path(runs, regime)}: no seed-*/scores.json')
+    scores = {str(json.loads(f.read_text())['seed']): json.loads(f.read_text()) for f in files}
+    first = next(iter(scores.values()))
+    arms = [a for a in first['arms'] if all(a in sc['arms'] for sc in scores.values())]
+    per = {s: {a: seed_endpoints(sc['arms'][a]) for a in arms} for s, sc in scores.items()}
+    picks = {s: {a: pick_metrics(sc['arms'][a]['rows']) for a in arms} for s, sc in scores.items()}
+    cal = {s: {a: {b: ece(sc['arms'][a]['reliability'][b]) for b in 'ab'} for a in arms}
+           for s, sc in scores.items()}
+    rel = {a: {b: {k: np.sum([sc['arms'][a]['reliability'][b][k] for sc in scores.values()], 0).tolist()
+                   for k in ('count', 'correct', 'k_sum')} for b in 'ab'} for a in arms}
+    teach = {s: {a: sc['arms'][a].get('teachers') for a in arms} for s, sc in scores.items()}
+    family = [a for a in arms if a not in (REFERENCE, 'warmup')]
+    tests = {e: compare(per, family, e) for e in ENDPOINTS}
+    return {'regime': regime, 'seeds': sorted(per, key=int), 'arms': arms, 'family': family,
+            'primary': PRIMARY, 'n_test': first['n_test'], 'precision': first['precision'],
+            'commits': sorted({sc['commit'] for sc in scores.values()}),
+            'commands': sorted({sc['command'] for sc in scores.values()}),
+            'seconds': {s: sc['seconds'] for s, sc in scores.items()},
+            'config': {a: first['arms'][a]['config'] for a in arms},
+            'per_seed': per, 'picks': picks, 'ece': cal, 'reliability': rel, 'teachers': teach,
+            'tests': tests}
+
+# %% ../nbs/95_claim.ipynb #5b9a30f4
+ARM_LABELS = {'warmup': 'warm-up model (start of every arm)', 'sup': 'supervised',
+              'sup_bn': 'supervised + BN on the unlabelled (AdaBN)', 'mean_teacher': 'mean teacher (EMA)',
+              'uni': 'unidirectional (A -> B)', 'aps': 'APS only', 'acs': 'ACS only',
+              'dual': 'dual branch, APS + ACS'}
+REGIME_LABELS = {'in_domain': 'In-domain labels', 'shift': 'Labels from another domain (FlyingShapes)'}
+
+def _f(x, d=3) -> str: return 'n/a' if x is None or not math.isfinite(x) else f'{x:.{d}f}'
+def _pv(p) -> str: return f'{p:.4f}' if p < 0.01 else f'{p:.3f}'
+
+def _over(res, arm, e=PRIMARY) -> tuple:
+    "Mean and sd over seeds of endpoint e of arm."
+    v = [res['per_seed'][s][arm][e] for s in res['seeds']]
+    return float(np.mean(v)), float(np.std(v, ddof=1)) if len(v) > 1 else math.nan
+
+def claim_table(res: dict, endpoint: str = PRIMARY) -> str:
+    "Per arm: every seed's value, mean ± sd, and dual - arm with CI, sign-flip p, Holm p, decision."
+    seeds, t = res['seeds'], res['tests'][endpoint]
+    head = ['arm'] + [f's{s}' for s in seeds] + ['mean ± sd', 'dual - arm', '95 % CI', 'dual better in',
+                                                  'p (sign flip)', 'p (Holm)', 'decision']
+    lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
+    for a in res['arms']:
+        m, sd = _over(res, a, endpoint)
+        cells = [ARM_LABELS.get(a, a)] + [_f(res['per_seed'][s][a][endpoint]) for s in seeds]
+        cells.append(f'{_f(m)} ± {_f(sd)}')
+        if a in t:
+            c = t[a]
+            cells += [f"{c['mean']:+.3f}", f"[{c['ci'][0]:+.3f}, {c['ci'][1]:+.3f}]",
+                      f"{c['better_in']} of {len(seeds)}", _pv(c['p']), _pv(c['p_holm']), c['decision']]
+        else: cells += ['—'] * 6
+        lines.append('| ' + ' | '.join(cells) + ' |')
+    return '\n'.join(lines)
+
+def pick_table(res: dict) -> str:
+    "Per arm, mean over seeds: regret of the pick and of the best constant pick, accuracy, ties, ECE."
+    head = ['arm', 'regret of the pick (px)', 'regret of the best constant pick (px)',
+            'pick right (%)', 'constant right (%)', 'K ties', 'Spearman dK vs dMAE', 'ECE of K (A / B)']
+    lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
+    S = res['seeds']
+    for a in res['arms']:
+        pm = [res['picks'][s][a] for s in S]
+        mean = lambda k: float(np.nanmean([p[k] for p in pm]))
+        e = [float(np.mean([res['ece'][s][a][b] for s in S])) for b in 'ab']
+        lines.append('| ' + ' | '.join([
+            ARM_LABELS.get(a, a), _f(mean('regret')), _f(mean('regret_constant')),
+            f"{100 * mean('accuracy'):.0f}", f"{100 * mean('constant_accuracy'):.0f}",
+            str(sum(p['k_ties'] for p in pm)), _f(mean('spearman'), 2),
+            f'{e[0]:.3f} / {e[1]:.3f}']) + ' |')
+    return '\n'.join(lines)
+
+def teacher_table(res: dict) -> str:
+    "Per arm, mean over seeds and branches: the final model on the unlabelled pairs (hidden GT)."
+    head = ['arm', 'MAE on the unlabelled (px)', '>3 px (%)', 'wrong by >3 px with K > 0.5 (%)']
+    lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
+    for a in res['arms']:
+        ts = [res['teachers'][s][a] for s in res['seeds'] if res['teachers'][s][a]]
+        if not ts: continue
+        m = lambda k: float(np.mean([t[b][k] for t in ts for b in 'ab']))
+        lines.append(f"| {ARM_LABELS.get(a, a)} | {_f(m('mae'))} | {_f(m('out3'), 2)} | "
+                     f"{_f(m('confident_wrong'), 2)} |")
+    return '\n'.join(lines)
+
+def claim_sentence(res: dict) -> str:
+    "The regime's decided result in one sentence (primary endpoint), with its numbers."
+    t, n = res['tests'][PRIMARY], len(res['seeds'])
+    dm, dsd = _over(res, REFERENCE)
+    parts = []
+    for a in res['family']:
+        c, (m, sd) = t[a], _over(res, a)
+        parts.append(f"{ARM_LABELS[a]} {m:.3f} ± {sd:.3f} (dual - it {c['mean']:+.3f} px, 95 % CI "
+                     f"[{c['ci'][0]:+.3f}, {c['ci'][1]:+.3f}], dual better in {c['better_in']} of {n} "
+                     f"seeds, Holm p {_pv(c['p_holm'])}: {c['decision']})")
+    helps = all(t[a]['decision'] == 'dual better' for a in ('sup', 'sup_bn', 'mean_teacher') if a in t)
+    verdict = ('the dual branch helps' if helps else
+               'the claim "the dual branch helps" is not supported')
+    return (f"**{REGIME_LABELS[res['regime']]}, {n} seeds:** branch MAE of the dual branch "
+            f"{dm:.3f} ± {dsd:.3f} px; " + '; '.join(parts) + f". Decision: {verdict} in this regime.")
+
+def reliability_figure(res: dict, arms=('sup', 'dual')):
+    "K's reliability diagram per arm (both branches, all seeds pooled): accuracy vs mean K per bin."
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(4.6, 4.2))
+    ax.plot([0, 1], [0, 1], color='0.6', lw=1, ls='--', label='calibrated')
+    for a in arms:
+        if a not in res['reliability']: continue
+        r = {k: np.add(*[np.asarray(res['reliability'][a][b][k]) for b in 'ab'])
+             for k in ('count', 'correct', 'k_sum')}
+        keep = r['count'] > 0
+        ax.plot(r['k_sum'][keep] / r['count'][keep], r['correct'][keep] / r['count'][keep], 'o-',
+                label=ARM_LABELS.get(a, a))
+    ax.set(xlabel='mean K in the bin', ylabel='share of pixels within 3 px', xlim=(0, 1), ylim=(0, 1),
+           title=f"K's reliability, {REGIME_LABELS[res['regime']].lower()}")
+    ax.legend(fontsize=7, loc='lower right')
+    fig.tight_layout()
+    return fig
+
+def results_markdown(res: dict) -> str:
+    "The whole report of one regime: sentence, primary table, secondary tables, pick, teachers."
+    n = len(res['seeds'])
+    out = [claim_sentence(res), '',
+           f"Primary endpoint, {ENDPOINTS[PRIMARY]}, per seed ({res['n_test']} test pairs each; "
+           f"{res['precision']}; tests of dual against each arm over the {n} seeds):", '',
+           claim_table(res)]
+    for e in ENDPOINTS:
+        if e == PRIMARY: continue
+        out += ['', f'Secondary, {ENDPOINTS[e]} (reported, not decided on):', '', claim_table(res, e)]
+    out += ['', 'The pick and the calibration of K (means over seeds):', '', pick_table(res), '',
+            'The final branches as teachers, on the unlabelled pairs (their hidden ground truth):', '',
+            teacher_table(res), '',
+            f"Code {', '.join(c[:10] for c in res['commits'])}; commands: "
+            + '; '.join(f'`{c}`' for c in res['commands']) + '.']
+    return '\n'.join(out)
+
+def readme_summary(results: dict) -> str:
+    "The README's paragraph on the claim: one sentence per regime, from the result files."
+    return '\n'.join(f'- {claim_sentence(results[r])}' for r in REGIMES if r in results)
+
+# %% ../nbs/95_claim.ipynb #da8c29ef
+def write_results(runs, out) -> list:
+    "collect() every regime with runs into out/REGIME.json; out/README.md rendered from them."
+    found = {r: collect(runs, r) for r in REGIMES if list(Path(runs, r).glob('seed-*/scores.json'))}
+    if not found: raise FileNotFoundError(f'{runs}: no finished seed of any regime')
+    out = Path(out); out.mkdir(parents=True, exist_ok=True)
+    done = []
+    for r, res in found.items():
+        (out / f'{r}.json').write_text(json.dumps(res, indent=1) + '\n')
+        done.append(str(out / f'{r}.json'))
+    results = load_results(out)
+    (out / 'README.md').write_text(report_markdown(results) + '\n')
+    (out / 'summary.md').write_text(readme_summary(results) + '\n')      # the README's and the demo's
+    return done
+
+def load_results(folder=None) -> dict:
+    "{regime: result dict} of the committed result files (experiments/claim by default)."
+    import bsdual
+    folder = Path(bsdual.__file__).resolve().parents[1] / 'experiments' / 'claim' if folder is None else folder
+    return {r: json.loads((Path(folder) / f'{r}.json').read_text()) for r in REGIMES
+            if (Path(folder) / f'{r}.json').is_file()}
+
+def report_markdown(results: dict) -> str:
+    "experiments/claim/README.md: the protocol's pointer and every regime's report."
+    head = ['# The dual branch\'s claim: results', '',
+            'Generated by `python -m bsdual.claim collect` from the runs of `python -m bsdual.claim run`',
+            '(protocol: lesson 15, first section). Do not edit: every number comes from the JSON files',
+            'beside this one.']
+    body = [x for r in results for x in ('', f'## {REGIME_LABELS[r]}', '', results_markdown(results[r]))]
+    return '\n'.join(head + body)
+
 # %% ../nbs/95_claim.ipynb #40b6434e
 def claim_parser() -> argparse.ArgumentParser:
     "The options of `python -m bsdual.claim`."
@@ -141,12 +408,19 @@ def claim_parser() -> argparse.ArgumentParser:
     r.add_argument('--semi-epochs', type=int, default=None, help='semi stage length [the preset\'s]')
     r.add_argument('--out', default='runs/claim')
     r.add_argument('--progress', action='store_true')
+    c = sub.add_parser('collect', help='result files and their report from finished runs')
+    c.add_argument('--runs', default='runs/claim')
+    c.add_argument('--out', default='experiments/claim')
     return p
 
 def claim_main(argv=None) -> int:
     "`python -m bsdual.claim run ...`: one line per finished seed; exit 2 on a bad argument."
     p = claim_parser()
     a = p.parse_args(argv)
+    if a.cmd == 'collect':
+        try: done = write_results(a.runs, a.out)
+        except FileNotFoundError as e: p.error(str(e))
+        print(f"wrote {', '.join(done)} and {Path(a.out) / 'README.md'}"); return 0
     arms = [x.strip() for x in a.arms.split(',') if x.strip()]
     bad = [x for x in arms if x not in ARMS]
     if bad: p.error(f'--arms: unknown arm(s) {bad} (choose from {", ".join(ARMS)})')

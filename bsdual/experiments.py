@@ -598,21 +598,12 @@ def committed(name: str):
     return json.loads(f.read_text()) if f.is_file() else None
 
 def multiseed_note() -> str:
-    "How the committed multi-seed headline came out, in two sentences (empty outside a clone)."
-    agg = committed('headline/multiseed.json')
-    if agg is None: return ''
-    s, t = agg['methods'], agg['tests']
-    sup, dual = s['none']['over_seeds']['mae'], s['both']['over_seeds']['mae']
-    tt = t[agg['rows'][1][0]]['mae']
-    acc = s['both'].get('pick_pooled', {}).get('accuracy', math.nan)
-    return (f"One seed is one draw of data, initialisation and batches. Over {len(agg['seeds'])} seeds "
-            f"(experiments/headline/ in the repository; `bsdual demo --seeds "
-            f"{agg['seeds'][0]}-{agg['seeds'][-1]} --out runs/headline` regenerates it): one supervised "
-            f"branch {sup['mean']:.3f} ± {sup['std']:.3f} px, dual branch {dual['mean']:.3f} ± "
-            f"{dual['std']:.3f} px MAE; paired test over seeds p = {tt['seeds']['p']:.3f}, pooled over "
-            f"all test pairs p = {tt['pooled']['p']:.3f} (minimum detectable difference "
-            f"{tt['mdd']:.3f} px); the confident pick chose the lower-error branch on "
-            f"{100 * acc:.0f} % of the test pairs.")
+    "What the pre-registered study over seeds decided (experiments/claim/summary.md; '' outside a clone)."
+    import bsdual
+    f = Path(bsdual.__file__).resolve().parents[1] / 'experiments' / 'claim' / 'summary.md'
+    if not f.is_file(): return ''
+    return ('One run of the demo is one seed; the claim is decided over 8 seeds with its controls '
+            '(lesson 15, `python -m bsdual.claim`, experiments/claim/):\n\n' + f.read_text().strip())
 
 def demo(cfg: Config | None = None, out='runs/demo', progress=True, reuse=True) -> dict:
     "Run the headline comparison on the synthetic benchmark; returns the results (report in out/report)."

@@ -103,7 +103,7 @@ def _cpu(req: str, emulate: bool, P) -> Precision:
             raise PrecisionError(f'--precision bf16: this CPU has {found}, so bfloat16 would be '
                                  'emulated and slower than float32; use --precision fp32 or auto')
         return P('bf16', f'emulated bfloat16: CPU has {found}')
-    return P('bf16', f'CPU has {found}')
+    return P('bf16', f'CPU has {found}; 3D convolutions shallower than their kernel in float32')
 
 def resolve_precision(precision='auto', device=None, dtype=torch.float32, cfg=None,
                       emulate: bool = False) -> Precision:

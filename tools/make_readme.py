@@ -19,13 +19,21 @@ def _directives(src):
         (dirs.append(m.group(1).strip()) if m else keep.append(line))
     return dirs, '\n'.join(keep).strip('\n')
 
+CLAIM_MARK = '<!-- claim-summary -->'
+
+def claim_summary() -> str:
+    "The claim's decided result, one line per regime, as `python -m bsdual.claim collect` wrote it."
+    f = ROOT / 'experiments' / 'claim' / 'summary.md'
+    return f.read_text().strip() if f.is_file() else '(no result file: experiments/claim/summary.md)'
+
 def render(nb_path=ROOT / 'nbs' / 'index.ipynb') -> str:
-    "Markdown text of the notebook at `nb_path`."
+    "Markdown text of the notebook at `nb_path` (the claim's marker replaced by its summary)."
     nb = json.loads(Path(nb_path).read_text())
     parts = []
     for c in nb['cells']:
         src = ''.join(c['source'])
-        if c['cell_type'] == 'markdown': parts.append(src.strip('\n')); continue
+        if c['cell_type'] == 'markdown':
+            parts.append(src.strip('\n').replace(CLAIM_MARK, claim_summary())); continue
         if c['cell_type'] != 'code': continue
         dirs, code = _directives(src)
         if any(d.startswith(('hide', 'export', 'default_exp')) for d in dirs): continue
