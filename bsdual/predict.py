@@ -356,8 +356,6 @@ def _predict(argv):
     a = predict_parser().parse_args(argv)
     calib = _calib_from_args(a)
     method = _method(a)
-    if isinstance(method, Predictor):                 # once: what ran, and why (lesson 91)
-        print(f'bsdual predict: precision {method.precision}', file=sys.stderr)
     lp, rp = Path(a.left), Path(a.right)
     if lp.is_dir() != rp.is_dir(): raise ValueError(f'LEFT and RIGHT must both be files or both be folders: {lp}, {rp}')
     pairs = folder_pairs(lp, rp) if lp.is_dir() else [(lp.stem, lp, rp)]
@@ -365,6 +363,8 @@ def _predict(argv):
     md = method.cfg.max_disp if isinstance(method, Predictor) else (a.max_disp or 192)
     for name, l_path, r_path in tqdm(pairs, desc='predict', unit='pair', disable=a.quiet or len(pairs) == 1):
         l, r = load_pair(l_path, r_path)
+        if name == pairs[0][0] and isinstance(method, Predictor):   # once, before the first pair
+            print(f'bsdual predict: precision {method.precision}', file=sys.stderr)   # (lesson 91)
         res = _predict_one(method, l, r, a, str(l_path))
         files = save_prediction(a.out, name, res, image=l, calib=calib, max_disp=md, ply=not a.no_ply)
         if len(pairs) == 1: print('\n'.join(f'{k}: {v}' for k, v in files.items()))
