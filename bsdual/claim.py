@@ -13,11 +13,12 @@ from .experiments import train_base, _train, benchmark, parse_seeds, unlabelled_
 from .metrics import disparity_metrics
 
 # %% auto #0
-__all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'N_BINS', 'ENDPOINTS', 'PRIMARY', 'REFERENCE', 'ARM_LABELS', 'REGIME_LABELS',
-           'study_config', 'reliability', 'score_model', 'teacher_quality', 'code_commit', 'run_seed', 'sign_flip_test',
-           'bootstrap_ci', 'holm', 'spearman', 'pick_metrics', 'ece', 'seed_endpoints', 'decide', 'compare', 'collect',
-           'claim_table', 'pick_table', 'teacher_table', 'claim_sentence', 'reliability_figure', 'results_markdown',
-           'readme_summary', 'write_results', 'load_results', 'report_markdown', 'claim_parser', 'claim_main']
+__all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'N_BINS', 'ENDPOINTS', 'PRIMARY', 'REFERENCE', 'FAMILIES', 'ARM_LABELS',
+           'REGIME_LABELS', 'study_config', 'reliability', 'score_model', 'teacher_quality', 'code_commit', 'run_seed',
+           'sign_flip_test', 'bootstrap_ci', 'holm', 'spearman', 'pick_metrics', 'ece', 'seed_endpoints', 'decide',
+           'compare', 'collect', 'claim_table', 'pick_table', 'teacher_table', 'claim_sentence', 'reliability_figure',
+           'results_markdown', 'readme_summary', 'write_results', 'load_results', 'report_markdown', 'claim_parser',
+           'claim_main']
 
 # %% ../nbs/95_claim.ipynb #a2c15ae4
 ARMS = {
@@ -193,6 +194,8 @@ ENDPOINTS = {'branch_mae': 'branch MAE (px)', 'branch_out3': 'branch >3 px (%)',
              'pick_mae': 'MAE of the pick (px)', 'avg_mae': 'MAE of (D_a + D_b)/2 (px)',
              'oracle_mae': 'MAE of the oracle pick (px)'}
 PRIMARY, REFERENCE = 'branch_mae', 'dual'
+FAMILIES = {'controls': ('sup', 'sup_bn', 'mean_teacher'),   # decide the claim (Holm within each)
+            'ablations': ('uni', 'aps', 'acs')}              # the method's own parts, reported
 
 def seed_endpoints(arm: dict) -> dict:
     "The endpoints of one arm in one seed: means over its test pairs."
@@ -210,7 +213,7 @@ def decide(mean: float, p_holm: float, alpha: float = 0.05) -> str:
     return 'no detectable difference'
 
 def compare(per_seed: dict, arms, endpoint: str, ref: str = REFERENCE) -> dict:
-    "ref - arm per seed for each arm: diffs, mean, CI, sign-flip p, Holm p over `arms`, decision."
+    "ref - arm per seed for each arm: diffs, mean, CI, sign-flip p, Holm p within `arms`, decision."
     seeds = sorted(per_seed, key=int)
     out = {}
     for a in arms:
@@ -237,9 +240,12 @@ def collect(runs, regime: str) -> dict:
     rel = {a: {b: {k: np.sum([sc['arms'][a]['reliability'][b][k] for sc in scores.values()], 0).tolist()
                    for k in ('count', 'correct', 'k_sum')} for b in 'ab'} for a in arms}
     teach = {s: {a: sc['arms'][a].get('teachers') for a in arms} for s, sc in scores.items()}
-    family = [a for a in arms if a not in (REFERENCE, 'warmup')]
-    tests = {e: compare(per, family, e) for e in ENDPOINTS}
+    family = [a for a in FAMILIES['controls'] if a in arms]
+    ablations = [a for a in FAMILIES['ablations'] if a in arms]
+    tests = {e: {**compare(per, family, e), **(compare(per, ablations, e) if ablations else {})}
+             for e in ENDPOINTS}
     return {'regime': regime, 'seeds': sorted(per, key=int), 'arms': arms, 'family': family,
+            'ablations': ablations,
             'primary': PRIMARY, 'n_test': first['n_test'], 'precision': first['precision'],
             'commits': sorted({sc['commit'] for sc in scores.values()}),
             'commands': sorted({sc['command'] for sc in scores.values()}),
