@@ -14,11 +14,11 @@ from .metrics import disparity_metrics
 
 # %% auto #0
 __all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'N_BINS', 'ENDPOINTS', 'PRIMARY', 'REFERENCE', 'FAMILIES', 'ARM_LABELS',
-           'REGIME_LABELS', 'study_config', 'reliability', 'score_model', 'teacher_quality', 'code_commit', 'run_seed',
-           'sign_flip_test', 'bootstrap_ci', 'holm', 'spearman', 'pick_metrics', 'ece', 'seed_endpoints', 'decide',
-           'compare', 'collect', 'claim_table', 'pick_table', 'teacher_table', 'claim_sentence', 'reliability_figure',
-           'results_markdown', 'readme_summary', 'write_results', 'load_results', 'report_markdown', 'claim_parser',
-           'claim_main']
+           'REGIME_LABELS', 'study_config', 'reliability', 'score_model', 'teacher_quality', 'gradient_norms',
+           'diagnose_seed', 'code_commit', 'run_seed', 'sign_flip_test', 'bootstrap_ci', 'holm', 'spearman',
+           'pick_metrics', 'ece', 'seed_endpoints', 'decide', 'compare', 'collect', 'claim_table', 'pick_table',
+           'teacher_table', 'diagnostics_table', 'claim_sentence', 'reliability_figure', 'results_markdown',
+           'readme_summary', 'write_results', 'load_results', 'report_markdown', 'claim_parser', 'claim_main']
 
 # %% ../nbs/95_claim.ipynb #a2c15ae4
 ARMS = {
@@ -98,6 +98,40 @@ def teacher_quality(path, cfg: Config) -> dict:
             acc[b] += [float(err.mean()), 100 * float((err > 3).float().mean()),
                        100 * float(((err > 3) & (K > 0.5)).float().mean())]
     return {b: dict(zip(('mae', 'out3', 'confident_wrong'), (acc[b] / len(ds)).tolist())) for b in 'ab'}
+
+# %% ../nbs/95_claim.ipynb #7587f1b8
+def gradient_norms(path, cfg: Config, n_batches: int = 4) -> dict:
+    "Mean norm of the DEnets' gradient of L_full (labelled) and of L_self (unlabelled) at `path`."
+    from bsdual.predict import load_checkpoint
+    from bsdual.train import build_model, supervised_loss, unsupervised_loss
+    from bsdual.engine import make_data
+    from bsdual.data import collate
+    ck, _ = load_checkpoint(path)
+    model = build_model('dual', cfg); model.load_state_dict(ck['model']); model.train()
+    rd = make_data(cfg, stages=('semi',))
+    params = [p for n, p in model.named_parameters() if '.denet.' in f'.{n}']
+    def norm(loss):
+        g = torch.autograd.grad(loss, params, allow_unused=True)
+        return float(torch.sqrt(sum((x.double() ** 2).sum() for x in g if x is not None)))
+    B, out = cfg.batch_size, {'full': [], 'self': []}
+    for i in range(n_batches):
+        lab = collate([rd.labelled[(i * B + j) % len(rd.labelled)] for j in range(B)])
+        unl = collate([rd.unlabelled[(i * B + j) % len(rd.unlabelled)] for j in range(B)])
+        out['full'].append(norm(supervised_loss(model(lab['left'], lab['right']), lab, cfg, 'dual')[0]))
+        out['self'].append(norm(unsupervised_loss(model(unl['left'], unl['right']), unl, cfg)[0]))
+    f, s = float(np.mean(out['full'])), float(np.mean(out['self']))
+    return {'grad_full': f, 'grad_self': s, 'ratio': s / f if f else math.nan}
+
+def diagnose_seed(out, regime: str, seed: int) -> dict:
+    "The warm-up model's teachers and the gradient norms at the start and end of the dual's semi stage."
+    cfg = study_config(regime, seed)
+    runs = Path(out) / regime / f'seed-{seed}' / 'runs'
+    res = {'seed': seed, 'teachers_at_start': teacher_quality(runs / 'warmup' / 'model.pt', cfg),
+           'grad_at_start': gradient_norms(runs / 'warmup' / 'model.pt', cfg),
+           'grad_at_end': gradient_norms(runs / 'dual' / 'model.pt', cfg)}
+    f = Path(out) / regime / f'seed-{seed}' / 'diagnostics.json'
+    f.write_text(json.dumps(res, indent=1))
+    return res
 
 # %% ../nbs/95_claim.ipynb #9953a27c
 def code_commit() -> str:
@@ -240,6 +274,8 @@ def collect(runs, regime: str) -> dict:
     rel = {a: {b: {k: np.sum([sc['arms'][a]['reliability'][b][k] for sc in scores.values()], 0).tolist()
                    for k in ('count', 'correct', 'k_sum')} for b in 'ab'} for a in arms}
     teach = {s: {a: sc['arms'][a].get('teachers') for a in arms} for s, sc in scores.items()}
+    diag = {str(json.loads(f.read_text())['seed']): json.loads(f.read_text())
+            for f in Path(runs, regime).glob('seed-*/diagnostics.json')}
     family = [a for a in FAMILIES['controls'] if a in arms]
     ablations = [a for a in FAMILIES['ablations'] if a in arms]
     tests = {e: {**compare(per, family, e), **(compare(per, ablations, e) if ablations else {})}
@@ -252,6 +288,7 @@ def collect(runs, regime: str) -> dict:
             'seconds': {s: sc['seconds'] for s, sc in scores.items()},
             'config': {a: first['arms'][a]['config'] for a in arms},
             'per_seed': per, 'picks': picks, 'ece': cal, 'reliability': rel, 'teachers': teach,
+            'diagnostics': {s: diag[s] for s in sorted(diag, key=int)},
             'tests': tests}
 
 # %% ../nbs/95_claim.ipynb #5b9a30f4
@@ -316,6 +353,21 @@ def teacher_table(res: dict) -> str:
                      f"{_f(m('confident_wrong'), 2)} |")
     return '\n'.join(lines)
 
+def diagnostics_table(res: dict) -> str:
+    "Per seed: the warm-up teachers on the unlabelled pairs, |grad L_self| / |grad L_full| at start, end."
+    d = res.get('diagnostics') or {}
+    if not d: return '(no diagnostics run)'
+    head = ['seed', 'teachers at the start: >3 px (%)', 'of which K > 0.5 (%)',
+            '|grad L_self| / |grad L_full|, start', 'end']
+    lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
+    for s, v in d.items():
+        t = v['teachers_at_start']
+        o3 = float(np.mean([t[b]['out3'] for b in 'ab']))
+        cw = float(np.mean([t[b]['confident_wrong'] for b in 'ab']))
+        lines.append(f"| {s} | {o3:.2f} | {100 * cw / o3 if o3 else math.nan:.0f} | "
+                     f"{v['grad_at_start']['ratio']:.3f} | {v['grad_at_end']['ratio']:.3f} |")
+    return '\n'.join(lines)
+
 def claim_sentence(res: dict) -> str:
     "The regime's decided result in one sentence (primary endpoint), with its numbers."
     t, n = res['tests'][PRIMARY], len(res['seeds'])
@@ -363,6 +415,9 @@ def results_markdown(res: dict) -> str:
     out += ['', 'The pick and the calibration of K (means over seeds):', '', pick_table(res), '',
             'The final branches as teachers, on the unlabelled pairs (their hidden ground truth):', '',
             teacher_table(res), '',
+            'Diagnostics (dual branch): the warm-up teachers on the unlabelled pairs, and the DEnets\' '
+            'gradient norms of L_self against L_full at the start and end of the semi stage:', '',
+            diagnostics_table(res), '',
             f"Code {', '.join(c[:10] for c in res['commits'])}; commands: "
             + '; '.join(f'`{c}`' for c in res['commands']) + '.']
     return '\n'.join(out)
@@ -414,6 +469,10 @@ def claim_parser() -> argparse.ArgumentParser:
     r.add_argument('--semi-epochs', type=int, default=None, help='semi stage length [the preset\'s]')
     r.add_argument('--out', default='runs/claim')
     r.add_argument('--progress', action='store_true')
+    d = sub.add_parser('diagnose', help='teachers and gradient norms of finished seeds')
+    d.add_argument('--regime', required=True, choices=tuple(REGIMES))
+    d.add_argument('--seeds', required=True)
+    d.add_argument('--out', default='runs/claim')
     c = sub.add_parser('collect', help='result files and their report from finished runs')
     c.add_argument('--runs', default='runs/claim')
     c.add_argument('--out', default='experiments/claim')
@@ -427,6 +486,13 @@ def claim_main(argv=None) -> int:
         try: done = write_results(a.runs, a.out)
         except FileNotFoundError as e: p.error(str(e))
         print(f"wrote {', '.join(done)} and {Path(a.out) / 'README.md'}"); return 0
+    if a.cmd == 'diagnose':
+        try: seeds = parse_seeds(a.seeds)
+        except ValueError as e: p.error(str(e))
+        for s in seeds:
+            r = diagnose_seed(a.out, a.regime, s)
+            print(f"{a.regime} seed {s}: L_self/L_full {r['grad_at_start']['ratio']:.3f}", flush=True)
+        return 0
     arms = [x.strip() for x in a.arms.split(',') if x.strip()]
     bad = [x for x in arms if x not in ARMS]
     if bad: p.error(f'--arms: unknown arm(s) {bad} (choose from {", ".join(ARMS)})')
