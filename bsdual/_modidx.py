@@ -73,6 +73,7 @@ d = { 'settings': {'branch': 'main', 'doc_baseurl': '/', 'doc_host': '', 'git_ur
                               'bsdual.claim.diagnose_seed': ('claim.html#diagnose_seed', 'bsdual/claim.py'),
                               'bsdual.claim.diagnostics_table': ('claim.html#diagnostics_table', 'bsdual/claim.py'),
                               'bsdual.claim.ece': ('claim.html#ece', 'bsdual/claim.py'),
+                              'bsdual.claim.findings': ('claim.html#findings', 'bsdual/claim.py'),
                               'bsdual.claim.gradient_norms': ('claim.html#gradient_norms', 'bsdual/claim.py'),
                               'bsdual.claim.holm': ('claim.html#holm', 'bsdual/claim.py'),
                               'bsdual.claim.load_results': ('claim.html#load_results', 'bsdual/claim.py'),

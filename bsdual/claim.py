@@ -17,7 +17,7 @@ __all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'N_BINS', 'ENDPOINTS', 'PRI
            'REGIME_LABELS', 'study_config', 'reliability', 'score_model', 'teacher_quality', 'gradient_norms',
            'diagnose_seed', 'code_commit', 'run_seed', 'sign_flip_test', 'bootstrap_ci', 'holm', 'spearman',
            'pick_metrics', 'ece', 'seed_endpoints', 'decide', 'compare', 'collect', 'claim_table', 'pick_table',
-           'teacher_table', 'diagnostics_table', 'claim_sentence', 'reliability_figure', 'results_markdown',
+           'teacher_table', 'diagnostics_table', 'findings', 'claim_sentence', 'reliability_figure', 'results_markdown',
            'readme_summary', 'write_results', 'load_results', 'report_markdown', 'claim_parser', 'claim_main']
 
 # %% ../nbs/95_claim.ipynb #a2c15ae4
@@ -368,6 +368,41 @@ def diagnostics_table(res: dict) -> str:
                      f"{v['grad_at_start']['ratio']:.3f} | {v['grad_at_end']['ratio']:.3f} |")
     return '\n'.join(lines)
 
+def findings(res: dict) -> str:
+    "What the measurements say about why, as sentences whose every number and verdict is computed."
+    S, t, out = res['seeds'], res['tests'][PRIMARY], []
+    if 'sup' in t:
+        c = t['sup']
+        worse = sum(x > 0 for x in c['diffs'])
+        out.append(f"Against supervision alone the dual branch's branch MAE is higher in {worse} of "
+                   f"{len(S)} seeds (mean {c['mean']:+.3f} px, 95 % CI [{c['ci'][0]:+.3f}, "
+                   f"{c['ci'][1]:+.3f}]; sign-flip p {_pv(c['p'])} unadjusted, "
+                   f"{_pv(c['p_holm'])} after Holm).")
+    d = res.get('diagnostics') or {}
+    if d:
+        ratio = [v['grad_at_start']['ratio'] for v in d.values()]
+        o3 = [np.mean([v['teachers_at_start'][b]['out3'] for b in 'ab']) for v in d.values()]
+        cw = [np.mean([v['teachers_at_start'][b]['confident_wrong'] for b in 'ab']) for v in d.values()]
+        share = 100 * float(np.sum(cw) / np.sum(o3)) if np.sum(o3) else math.nan
+        out.append(f"The unlabelled pairs do move the weights: at the start of the semi stage the "
+                   f"DEnets' gradient of L_self is {min(ratio):.2f}-{max(ratio):.2f} times that of "
+                   f"L_full ({len(d)} seeds). What they teach: the warm-up branches are wrong by more "
+                   f"than 3 px on {min(o3):.1f}-{max(o3):.1f} % of the unlabelled pixels, and {share:.0f} % "
+                   f"of those wrong pixels have K > 0.5: APS and ACS pass those errors on to the "
+                   f"other branch with a confidence weight above one half.")
+    both = [a for a in res['arms'] if a != 'warmup']
+    beats = [a for a in both if np.mean([res['picks'][s][a]['regret'] for s in S])
+             < np.mean([res['picks'][s][a]['regret_constant'] for s in S])]
+    out.append(f"The pick (larger mean K) has a smaller regret than the best constant pick for "
+               f"{len(beats)} of the {len(both)} trained arms" +
+               (f" ({', '.join(ARM_LABELS[a] for a in beats)})" if beats else '') + '.')
+    if 'sup' in res['arms'] and 'sup' in t:
+        avg = np.mean([res['per_seed'][s]['sup']['avg_mae'] for s in S])
+        dual_pick = np.mean([res['per_seed'][s][REFERENCE]['pick_mae'] for s in S])
+        out.append(f"Two supervised branches averaged, (D_a + D_b)/2, reach {avg:.3f} px MAE against "
+                   f"{dual_pick:.3f} px for the dual branch's pick (means over seeds).")
+    return ' '.join(out)
+
 def claim_sentence(res: dict) -> str:
     "The regime's decided result in one sentence (primary endpoint), with its numbers."
     t, n = res['tests'][PRIMARY], len(res['seeds'])
@@ -405,7 +440,7 @@ def reliability_figure(res: dict, arms=('sup', 'dual')):
 def results_markdown(res: dict) -> str:
     "The whole report of one regime: sentence, primary table, secondary tables, pick, teachers."
     n = len(res['seeds'])
-    out = [claim_sentence(res), '',
+    out = [claim_sentence(res), '', findings(res), '',
            f"Primary endpoint, {ENDPOINTS[PRIMARY]}, per seed ({res['n_test']} test pairs each; "
            f"{res['precision']}; tests of dual against each arm over the {n} seeds):", '',
            claim_table(res)]
