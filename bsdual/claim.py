@@ -373,8 +373,9 @@ def findings(res: dict) -> str:
     S, t, out = res['seeds'], res['tests'][PRIMARY], []
     if 'sup' in t:
         c = t['sup']
-        worse = sum(x > 0 for x in c['diffs'])
-        out.append(f"Against supervision alone the dual branch's branch MAE is higher in {worse} of "
+        side = 'higher' if c['mean'] > 0 else 'lower'
+        n = sum((x > 0) if c['mean'] > 0 else (x < 0) for x in c['diffs'])
+        out.append(f"Against supervision alone the dual branch's branch MAE is {side} in {n} of "
                    f"{len(S)} seeds (mean {c['mean']:+.3f} px, 95 % CI [{c['ci'][0]:+.3f}, "
                    f"{c['ci'][1]:+.3f}]; sign-flip p {_pv(c['p'])} unadjusted, "
                    f"{_pv(c['p_holm'])} after Holm).")
