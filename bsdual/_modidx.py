@@ -68,6 +68,7 @@ d = { 'settings': {'branch': 'main', 'doc_baseurl': '/', 'doc_host': '', 'git_ur
                               'bsdual.claim.claim_table': ('claim.html#claim_table', 'bsdual/claim.py'),
                               'bsdual.claim.code_commit': ('claim.html#code_commit', 'bsdual/claim.py'),
                               'bsdual.claim.collect': ('claim.html#collect', 'bsdual/claim.py'),
+                              'bsdual.claim.command_line': ('claim.html#command_line', 'bsdual/claim.py'),
                               'bsdual.claim.compare': ('claim.html#compare', 'bsdual/claim.py'),
                               'bsdual.claim.decide': ('claim.html#decide', 'bsdual/claim.py'),
                               'bsdual.claim.diagnose_seed': ('claim.html#diagnose_seed', 'bsdual/claim.py'),

@@ -15,10 +15,11 @@ from .metrics import disparity_metrics
 # %% auto #0
 __all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'N_BINS', 'ENDPOINTS', 'PRIMARY', 'REFERENCE', 'FAMILIES', 'ARM_LABELS',
            'REGIME_LABELS', 'study_config', 'reliability', 'score_model', 'teacher_quality', 'gradient_norms',
-           'diagnose_seed', 'code_commit', 'run_seed', 'sign_flip_test', 'bootstrap_ci', 'holm', 'spearman',
-           'pick_metrics', 'ece', 'seed_endpoints', 'decide', 'compare', 'collect', 'claim_table', 'pick_table',
-           'teacher_table', 'diagnostics_table', 'findings', 'claim_sentence', 'reliability_figure', 'results_markdown',
-           'readme_summary', 'write_results', 'load_results', 'report_markdown', 'claim_parser', 'claim_main']
+           'diagnose_seed', 'code_commit', 'command_line', 'run_seed', 'sign_flip_test', 'bootstrap_ci', 'holm',
+           'spearman', 'pick_metrics', 'ece', 'seed_endpoints', 'decide', 'compare', 'collect', 'claim_table',
+           'pick_table', 'teacher_table', 'diagnostics_table', 'findings', 'claim_sentence', 'reliability_figure',
+           'results_markdown', 'readme_summary', 'write_results', 'load_results', 'report_markdown', 'claim_parser',
+           'claim_main']
 
 # %% ../nbs/95_claim.ipynb #a2c15ae4
 ARMS = {
@@ -145,6 +146,12 @@ def code_commit() -> str:
     except (OSError, subprocess.SubprocessError): return 'unknown'
     return (h + ('+dirty' if dirty else '')) if h else 'unknown'
 
+def command_line(argv) -> str:
+    "A run's command as a user types it: `python -m bsdual.claim ...` for the module (no local paths)."
+    argv = list(argv)
+    if argv and Path(argv[0]).name == 'claim.py': return ' '.join(['python -m bsdual.claim', *argv[1:]])
+    return ' '.join(argv)
+
 def run_seed(out, regime: str, seed: int, arms=tuple(ARMS), semi_epochs=None, progress=False) -> dict:
     "Train and score one seed of `regime`: the warm-up model and every arm; saves scores.json."
     over = {} if semi_epochs is None else {'semi_epochs': int(semi_epochs)}
@@ -155,7 +162,7 @@ def run_seed(out, regime: str, seed: int, arms=tuple(ARMS), semi_epochs=None, pr
     base = train_base(cfg, seed_dir / 'runs', progress)       # shared by every semi length too
     data = benchmark(cfg)
     res = {'regime': regime, 'seed': seed, 'commit': code_commit(), 'precision': PRECISION,
-           'command': ' '.join(sys.argv), 'n_test': len(data['test']), 'arms': {}}
+           'command': command_line(sys.argv), 'n_test': len(data['test']), 'arms': {}}
     res['arms']['warmup'] = {'config': cfg.to_dict(), **score_model(base['warmup'], data['test'])}
     for arm in arms:
         acfg = cfg.replace(**ARMS[arm])
@@ -284,7 +291,7 @@ def collect(runs, regime: str) -> dict:
             'ablations': ablations,
             'primary': PRIMARY, 'n_test': first['n_test'], 'precision': first['precision'],
             'commits': sorted({sc['commit'] for sc in scores.values()}),
-            'commands': sorted({sc['command'] for sc in scores.values()}),
+            'commands': sorted({command_line(sc['command'].split(' ')) for sc in scores.values()}),
             'seconds': {s: sc['seconds'] for s, sc in scores.items()},
             'config': {a: first['arms'][a]['config'] for a in arms},
             'per_seed': per, 'picks': picks, 'ece': cal, 'reliability': rel, 'teachers': teach,
