@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from .config import Config, load_preset
-from .experiments import train_base, _train, benchmark, parse_seeds, unlabelled_truth
+from .experiments import train_base, _train, benchmark, parse_seeds, pseudo_label_quality
 from .metrics import disparity_metrics
 
 # %% auto #0
@@ -83,22 +83,10 @@ def score_model(path, ds) -> dict:
             rel[b] = t if rel[b] is None else {k: [x + y for x, y in zip(rel[b][k], t[k])] for k in t}
     return {'rows': rows, 'reliability': rel}
 
-@torch.no_grad()
 def teacher_quality(path, cfg: Config) -> dict:
     "Each branch on the unlabelled pairs against their hidden GT: MAE, >3 px, confidently wrong."
-    from bsdual.predict import Predictor
-    from bsdual.dual import predict_pair
-    p, ds = Predictor.from_checkpoint(path, precision=PRECISION), unlabelled_truth(cfg)
-    acc = {b: np.zeros(3) for b in 'ab'}
-    for i in range(len(ds)):
-        s = ds[i]
-        r = predict_pair(p.model.branches, s['left'].to(p.device), s['right'].to(p.device))
-        v = s['valid']
-        for b in 'ab':
-            err, K = (r[f'disp_{b}'].cpu() - s['disp']).abs()[v], r[f'conf_{b}'].cpu()[v]
-            acc[b] += [float(err.mean()), 100 * float((err > 3).float().mean()),
-                       100 * float(((err > 3) & (K > 0.5)).float().mean())]
-    return {b: dict(zip(('mae', 'out3', 'confident_wrong'), (acc[b] / len(ds)).tolist())) for b in 'ab'}
+    q = pseudo_label_quality(path, cfg)                    # lesson 15's measurement, per branch
+    return {b: {k: q[b][k] for k in ('mae', 'out3', 'confident_wrong')} for b in 'ab'}
 
 # %% ../nbs/95_claim.ipynb #7587f1b8
 def gradient_norms(path, cfg: Config, n_batches: int = 4) -> dict:

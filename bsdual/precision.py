@@ -171,10 +171,11 @@ def shallow_conv3d(x, w) -> bool:
     "True for a 3D convolution (input x, weight w) whose input is shallower than its kernel."
     return x.dim() == 5 and w.dim() == 5 and x.shape[2] < w.shape[2]
 
-def _routed(func, args) -> bool:
+def _routed(func, args, kwargs) -> bool:
     "Whether this call is a bf16-autocast CPU conv3d with a weight gradient on a shallow input."
-    if func is not torch.nn.functional.conv3d or len(args) < 2: return False
-    x, w = args[0], args[1]
+    if func is not torch.nn.functional.conv3d: return False
+    x, w = (list(args) + [kwargs.get('input'), kwargs.get('weight')][len(args):])[:2]
+    if not (torch.is_tensor(x) and torch.is_tensor(w)): return False
     return (x.device.type == 'cpu' and torch.is_grad_enabled() and w.requires_grad
             and autocast_dtype('cpu') == torch.bfloat16 and shallow_conv3d(x, w))
 
@@ -184,10 +185,10 @@ class ShallowConv3dFloat32(torch.overrides.TorchFunctionMode):
 
     def __torch_function__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
-        if not _routed(func, args): return func(*args, **kwargs)
+        if not _routed(func, args, kwargs): return func(*args, **kwargs)
         type(self).routed += 1
         with float32_region('cpu'):                  # float32 forward, so float32 backward
-            return func(*[to_float32(a) for a in args], **kwargs)
+            return func(*map(to_float32, args), **{k: to_float32(v) for k, v in kwargs.items()})
 
 @contextlib.contextmanager
 def cpu_bf16_autocast():
