@@ -13,13 +13,14 @@ from .experiments import train_base, _train, benchmark, parse_seeds, pseudo_labe
 from .metrics import disparity_metrics
 
 # %% auto #0
-__all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'N_BINS', 'ENDPOINTS', 'PRIMARY', 'REFERENCE', 'FAMILIES', 'ARM_LABELS',
-           'REGIME_LABELS', 'study_config', 'reliability', 'score_model', 'teacher_quality', 'gradient_norms',
-           'diagnose_seed', 'code_commit', 'command_line', 'run_seed', 'sign_flip_test', 'bootstrap_ci', 'holm',
-           'spearman', 'pick_metrics', 'ece', 'seed_endpoints', 'decide', 'compare', 'collect', 'claim_table',
-           'pick_table', 'teacher_table', 'diagnostics_table', 'findings', 'claim_sentence', 'reliability_figure',
-           'results_markdown', 'readme_summary', 'write_results', 'load_results', 'report_markdown', 'claim_parser',
-           'claim_main']
+__all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'LATER_KEYS', 'N_BINS', 'ENDPOINTS', 'PRIMARY', 'REFERENCE', 'FAMILIES',
+           'ARM_LABELS', 'REGIME_LABELS', 'ROUND2', 'ROUND2_LABELS', 'study_config', 'reliability', 'score_model',
+           'teacher_quality', 'gradient_norms', 'diagnose_seed', 'code_commit', 'command_line', 'point_dir', 'run_seed',
+           'sign_flip_test', 'bootstrap_ci', 'holm', 'spearman', 'pick_metrics', 'ece', 'seed_endpoints', 'decide',
+           'compare', 'collect', 'claim_table', 'pick_table', 'teacher_table', 'diagnostics_table', 'findings',
+           'claim_sentence', 'reliability_figure', 'results_markdown', 'readme_summary', 'collect_round2',
+           'round2_table', 'round2_sentence', 'round2_markdown', 'write_results', 'load_results', 'report_markdown',
+           'claim_parser', 'claim_main']
 
 # %% ../nbs/95_claim.ipynb #a2c15ae4
 ARMS = {
@@ -30,9 +31,11 @@ ARMS = {
     'aps': dict(acs=False),
     'acs': dict(aps=False),
     'dual': dict(),
+    'dual_omega': dict(pseudo_threshold=0.8),   # round 2: the paper's confidence threshold (lesson 08)
 }
 REGIMES = {'in_domain': dict(), 'shift': dict(synth_label_domain='shapes')}
 PRESET, PRECISION = 'tiny', 'fp32'          # float32: the same numbers on every CPU class
+LATER_KEYS = {'pseudo_threshold': 0.0}     # keys added after round 1, at the value it ran with
 
 def study_config(regime: str, seed: int, **over) -> Config:
     "The preset of one regime and seed (float32), with `over` (e.g. semi_epochs) on top."
@@ -140,26 +143,40 @@ def command_line(argv) -> str:
     if argv and Path(argv[0]).name == 'claim.py': return ' '.join(['python -m bsdual.claim', *argv[1:]])
     return ' '.join(argv)
 
-def run_seed(out, regime: str, seed: int, arms=tuple(ARMS), semi_epochs=None, progress=False) -> dict:
-    "Train and score one seed of `regime`: the warm-up model and every arm; saves scores.json."
+def point_dir(semi_epochs=None, labels=None) -> str:
+    "The sub-folder of a curve point in a seed's folder: '' (the preset), semi-N or labels-N."
+    if semi_epochs is not None and labels is not None:
+        raise ValueError('--semi-epochs and --labels: one curve at a time, not both')
+    if semi_epochs is not None: return f'semi-{int(semi_epochs)}'
+    return '' if labels is None else f'labels-{int(labels)}'
+
+def run_seed(out, regime: str, seed: int, arms=tuple(ARMS), semi_epochs=None, progress=False,
+             labels=None) -> dict:
+    "Train and score one seed of `regime`: the warm-up model and every arm; adds them to scores.json."
     over = {} if semi_epochs is None else {'semi_epochs': int(semi_epochs)}
+    if labels is not None: over['synth_labelled'] = int(labels)
     cfg = study_config(regime, seed, **over)
     seed_dir = Path(out) / regime / f'seed-{seed}'
-    root = seed_dir if semi_epochs is None else seed_dir / f'semi-{int(semi_epochs)}'
+    root = seed_dir / point_dir(semi_epochs, labels)
     t0 = time.time()
-    base = train_base(cfg, seed_dir / 'runs', progress)       # shared by every semi length too
+    base_dir = root / 'runs' if labels is not None else seed_dir / 'runs'   # semi lengths share it
+    base = train_base(cfg, base_dir, progress)
     data = benchmark(cfg)
-    res = {'regime': regime, 'seed': seed, 'commit': code_commit(), 'precision': PRECISION,
-           'command': command_line(sys.argv), 'n_test': len(data['test']), 'arms': {}}
+    f = root / 'scores.json'
+    old = json.loads(f.read_text())['arms'] if f.is_file() else {}       # arms of an earlier call
+    commit, command = code_commit(), command_line(sys.argv)
+    res = {'regime': regime, 'seed': seed, 'commit': commit, 'precision': PRECISION,
+           'command': command, 'n_test': len(data['test']), 'arms': dict(old)}
     res['arms']['warmup'] = {'config': cfg.to_dict(), **score_model(base['warmup'], data['test'])}
     for arm in arms:
         acfg = cfg.replace(**ARMS[arm])
         path = _train(acfg, root / 'runs' / arm, ('semi',), init=base['warmup'], progress=progress)
         res['arms'][arm] = {'config': acfg.to_dict(), **score_model(path, data['test']),
-                            'teachers': teacher_quality(path, acfg)}
+                            'teachers': teacher_quality(path, acfg), 'commit': commit,
+                            'command': command}
     res['seconds'] = round(time.time() - t0, 1)
     root.mkdir(parents=True, exist_ok=True)
-    (root / 'scores.json').write_text(json.dumps(res, indent=1))
+    tmp = f.with_suffix('.tmp'); tmp.write_text(json.dumps(res, indent=1)); tmp.replace(f)
     return res
 
 # %% ../nbs/95_claim.ipynb #50f79622
@@ -290,7 +307,8 @@ def collect(runs, regime: str) -> dict:
 ARM_LABELS = {'warmup': 'warm-up model (start of every arm)', 'sup': 'supervised',
               'sup_bn': 'supervised + BN on the unlabelled (AdaBN)', 'mean_teacher': 'mean teacher (EMA)',
               'uni': 'unidirectional (A -> B)', 'aps': 'APS only', 'acs': 'ACS only',
-              'dual': 'dual branch, APS + ACS'}
+              'dual': 'dual branch, APS + ACS',
+              'dual_omega': 'dual branch, pseudo-labels where K >= 0.8'}
 REGIME_LABELS = {'in_domain': 'In-domain labels', 'shift': 'Labels from another domain (FlyingShapes)'}
 
 def _f(x, d=3) -> str: return 'n/a' if x is None or not math.isfinite(x) else f'{x:.{d}f}'
@@ -454,19 +472,180 @@ def results_markdown(res: dict) -> str:
     return '\n'.join(out)
 
 def readme_summary(results: dict) -> str:
-    "The README's paragraph on the claim: one sentence per regime, from the result files."
-    return '\n'.join(f'- {claim_sentence(results[r])}' for r in REGIMES if r in results)
+    "The README's paragraph on the claim: one sentence per regime and round-2 family that ran."
+    lines = [f'- {claim_sentence(results[r])}' for r in REGIMES if r in results]
+    fams = results.get('round2', {}).get('families', {})
+    lines += [f'- {round2_sentence(n, f)}' for n, f in fams.items()
+              if any(p['run'] and p.get('round') != 1 for p in f['points'].values())]
+    return '\n'.join(lines)
+
+# %% ../nbs/95_claim.ipynb #edb05f41
+ROUND2 = {   # family: (curve key or None, the points run in round 2, round 1's point, arms, ref)
+    'semi_length': ('semi_epochs', (24, 60), 6, ('sup',), 'dual'),
+    'threshold': (None, (None,), None, ('sup', 'dual'), 'dual_omega'),
+    'labels': ('synth_labelled', (2, 4, 16), 8, ('sup',), 'dual'),
+    'ablations': (None, (None,), None, ('uni', 'aps', 'acs'), 'dual'),
+}
+ROUND2_LABELS = {'semi_length': 'Semi-length curve: dual vs supervised per semi stage length',
+                 'threshold': "The paper's confidence threshold (dual_omega) vs supervised and dual",
+                 'labels': 'Label-scarcity curve: dual vs supervised per number of labelled pairs',
+                 'ablations': "The method's parts: dual vs each ablation"}
+
+def _point_folder(key, value) -> str:
+    "The seed sub-folder of a round-2 point (see point_dir)."
+    if key is None: return ''
+    return point_dir(**({'semi_epochs': value} if key == 'semi_epochs' else {'labels': value}))
+
+def _round2_scores(runs, regime, seeds, folder) -> dict:
+    "{seed: scores dict} of one point, for the seeds that have one."
+    out = {}
+    for s in seeds:
+        f = Path(runs, regime, f'seed-{s}', folder, 'scores.json')
+        if f.is_file(): out[s] = json.loads(f.read_text())
+    return out
+
+def _check_warmup(r1: dict, scores: dict, folder: str):
+    "Raise unless every seed's warm-up endpoints equal round 1's (the same model)."
+    for s, sc in scores.items():
+        new, old = seed_endpoints(sc['arms']['warmup']), r1['per_seed'][s]['warmup']
+        if any(new[k] != old[k] for k in old):
+            raise ValueError(f'seed {s} ({folder or "preset"}): the warm-up model differs from round '
+                             f"1's ({new['branch_mae']} vs {old['branch_mae']} px): rerun round 1")
+
+def _family(r1, runs, regime, name) -> dict:
+    "One round-2 family: per point the per-seed endpoints, the tests, Holm over the registered ones."
+    key, values, r1_value, arms, ref = ROUND2[name]
+    seeds, points, ptests = r1['seeds'], {}, {}
+    for v in values:
+        folder = _point_folder(key, v)
+        sc = _round2_scores(runs, regime, seeds, folder)
+        if key != 'synth_labelled': _check_warmup(r1, sc, folder)
+        need = [a for a in (*arms, ref) if key is not None or a not in r1['arms']]
+        done = [s for s in seeds if s in sc and all(a in sc[s]['arms'] for a in need)]
+        pt = {'seeds_done': len(done), 'run': len(done) == len(seeds)}
+        if pt['run']:
+            per = {s: {a: (seed_endpoints(sc[s]['arms'][a]) if a in need else r1['per_seed'][s][a])
+                       for a in (*arms, ref)} for s in seeds}
+            pt['per_seed'] = per
+            pt['commits'] = sorted({sc[s]['arms'][a].get('commit', sc[s]['commit'])
+                                    for s in seeds for a in need})
+            pt['commands'] = sorted({sc[s]['arms'][a].get('command', sc[s]['command'])
+                                     for s in seeds for a in need})
+            pt['seconds'] = {s: sc[s]['seconds'] for s in seeds}
+            pt['config'] = {a: sc[seeds[0]]['arms'][a]['config'] for a in need}
+            pt['teachers'] = {s: {a: sc[s]['arms'][a].get('teachers') for a in need} for s in seeds}
+            ptests[str(v)] = {e: compare(per, arms, e, ref) for e in ENDPOINTS}
+        points[str(v)] = pt
+    if r1_value is not None:                                  # round 1's point of the curve
+        per = {s: {a: r1['per_seed'][s][a] for a in (*arms, ref)} for s in seeds}
+        points[str(r1_value)] = {'seeds_done': len(seeds), 'run': True, 'round': 1, 'per_seed': per}
+    tests = {}
+    for e in ENDPOINTS:                                       # Holm over every registered comparison
+        raw = {(v, a): (ptests[v][e][a]['p'] if v in ptests else 1.0)
+               for v in map(str, values) for a in arms}
+        adj = holm({f'{v}|{a}': p for (v, a), p in raw.items()})
+        tests[e] = {v: {a: {**ptests[v][e][a], 'p_holm': adj[f'{v}|{a}'],
+                            'decision': decide(ptests[v][e][a]['mean'], adj[f'{v}|{a}'])}
+                        for a in arms} for v in ptests}
+    order = sorted(points, key=lambda x: (x == 'None', float(x) if x != 'None' else 0))
+    return {'key': key, 'arms': list(arms), 'ref': ref, 'points': {v: points[v] for v in order},
+            'tests': tests}
+
+def collect_round2(runs, r1: dict) -> dict:
+    "Round 2 of the in-domain regime (lesson 15's registration) from `runs` and round 1's results."
+    fam = {n: _family(r1, runs, r1['regime'], n) for n in ROUND2}
+    return {'regime': r1['regime'], 'round': 2, 'seeds': r1['seeds'], 'precision': PRECISION,
+            'primary': PRIMARY, 'round1_commits': r1['commits'], 'families': fam}
+
+# %% ../nbs/95_claim.ipynb #eef97174
+_POINT = {'semi_epochs': '{} semi epochs', 'synth_labelled': '{} labelled pairs', None: 'the preset'}
+
+def _mean_sd(per, arm, e=PRIMARY) -> str:
+    "mean ± sd over seeds of endpoint e of arm in a per-seed dict."
+    v = [per[s][arm][e] for s in per]
+    return f'{np.mean(v):.3f} ± {np.std(v, ddof=1):.3f}'
+
+def round2_table(fam: dict, endpoint: str = PRIMARY) -> str:
+    "One family: per point and compared arm, both arms' mean ± sd, the difference, its tests, decision."
+    ref, t = fam['ref'], fam['tests'][endpoint]
+    head = ['point', 'round', f'{ref}: mean ± sd', 'arm', 'arm: mean ± sd', f'{ref} - arm', '95 % CI',
+            f'{ref} better in', 'p (sign flip)', 'p (Holm)', 'decision']
+    lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
+    for v, pt in fam['points'].items():
+        where = _POINT[fam['key']].format(v)
+        for a in fam['arms']:
+            if not pt['run']:
+                lines.append(f"| {where} | 2 | — | {ARM_LABELS[a]} | — | not run ({pt['seeds_done']} "
+                             f"of 8 seeds finished) | | | | | |")
+                continue
+            c = t.get(v, {}).get(a)
+            cells = [where, str(pt.get('round', 2)), _mean_sd(pt['per_seed'], ref, endpoint),
+                     ARM_LABELS[a], _mean_sd(pt['per_seed'], a, endpoint)]
+            if c is None: cells += ['(round 1: see its table)'] + [''] * 5
+            else:
+                n = len(c['diffs'])
+                cells += [f"{c['mean']:+.3f}", f"[{c['ci'][0]:+.3f}, {c['ci'][1]:+.3f}]",
+                          f"{c['better_in']} of {n}", _pv(c['p']), _pv(c['p_holm']), c['decision']]
+            lines.append('| ' + ' | '.join(cells) + ' |')
+    return '\n'.join(lines)
+
+def round2_sentence(name: str, fam: dict) -> str:
+    "The family's result in one sentence per compared point and arm (primary endpoint)."
+    ref, t, parts = fam['ref'], fam['tests'][PRIMARY], []
+    for v, pt in fam['points'].items():
+        where = _POINT[fam['key']].format(v)
+        for a in fam['arms']:
+            if not pt['run']: parts.append(f'{where}, {a}: not run'); continue
+            c = t.get(v, {}).get(a)
+            if c is None: continue
+            parts.append(f"{where}: {ref} - {a} {c['mean']:+.3f} px (95 % CI [{c['ci'][0]:+.3f}, "
+                         f"{c['ci'][1]:+.3f}], {ref} better in {c['better_in']} of {len(c['diffs'])} "
+                         f"seeds, Holm p {_pv(c['p_holm'])}: {c['decision']})")
+    return f"**{ROUND2_LABELS[name]}.** " + ('; '.join(parts) if parts else 'not run') + '.'
+
+def round2_markdown(res: dict) -> str:
+    "Round 2's report: a sentence and a table per family (primary endpoint), then >3 px."
+    out = [f"Round 2, {REGIME_LABELS[res['regime']].lower()}, {len(res['seeds'])} seeds, "
+           f"{res['precision']}; {ENDPOINTS[PRIMARY]}.", '']
+    for name, fam in res['families'].items():
+        out += [round2_sentence(name, fam), '', round2_table(fam), '',
+                f'Secondary, {ENDPOINTS["branch_out3"]}:', '', round2_table(fam, 'branch_out3'), '']
+    cmds = sorted({c for f in res['families'].values() for p in f['points'].values()
+                   for c in p.get('commands', [])})
+    commits = sorted({c for f in res['families'].values() for p in f['points'].values()
+                      for c in p.get('commits', [])})
+    if cmds: out.append(f"Code {', '.join(c[:10] for c in commits)}; commands: "
+                        + '; '.join(f'`{c}`' for c in cmds) + '.')
+    return '\n'.join(out)
 
 # %% ../nbs/95_claim.ipynb #da8c29ef
+def _round1_done(runs, regime) -> bool:
+    "Whether every seed folder of `regime` has round 1's dual branch (round 2 adds other arms there)."
+    files = list(Path(runs, regime).glob('seed-*/scores.json'))
+    return bool(files) and all(REFERENCE in json.loads(f.read_text())['arms'] for f in files)
+
+def _round2_started(runs, regime) -> bool:
+    "Whether `runs` holds any round-2 point or arm of `regime`."
+    extra = [a for fam in ROUND2.values() for a in (*fam[3], fam[4]) if a not in (*FAMILIES['controls'],
+                                                                                REFERENCE)]
+    seeds = list(Path(runs, regime).glob('seed-*'))
+    return any(list(d.glob('semi-*/scores.json')) or list(d.glob('labels-*/scores.json')) or
+               ((d / 'scores.json').is_file() and
+                set(extra) & set(json.loads((d / 'scores.json').read_text())['arms'])) for d in seeds)
+
 def write_results(runs, out) -> list:
-    "collect() every regime with runs into out/REGIME.json; out/README.md rendered from them."
-    found = {r: collect(runs, r) for r in REGIMES if list(Path(runs, r).glob('seed-*/scores.json'))}
-    if not found: raise FileNotFoundError(f'{runs}: no finished seed of any regime')
-    out = Path(out); out.mkdir(parents=True, exist_ok=True)
-    done = []
-    for r, res in found.items():
-        (out / f'{r}.json').write_text(json.dumps(res, indent=1) + '\n')
+    "Round 1 of every regime whose runs are complete, round 2 if started; README.md and summary.md."
+    out, done = Path(out), []
+    out.mkdir(parents=True, exist_ok=True)
+    for r in REGIMES:
+        if not _round1_done(runs, r): continue              # keep the committed file of round 1
+        (out / f'{r}.json').write_text(json.dumps(collect(runs, r), indent=1) + '\n')
         done.append(str(out / f'{r}.json'))
+    r1 = load_results(out).get('in_domain')
+    if r1 is not None and _round2_started(runs, 'in_domain'):
+        (out / 'round2.json').write_text(json.dumps(collect_round2(runs, r1), indent=1) + '\n')
+        done.append(str(out / 'round2.json'))
+    if not done: raise FileNotFoundError(f'{runs}: no finished seed of any regime')
     results = load_results(out)
     (out / 'README.md').write_text(report_markdown(results) + '\n')
     (out / 'summary.md').write_text(readme_summary(results) + '\n')      # the README's and the demo's
@@ -476,7 +655,8 @@ def load_results(folder=None) -> dict:
     "{regime: result dict} of the committed result files (experiments/claim by default)."
     import bsdual
     folder = Path(bsdual.__file__).resolve().parents[1] / 'experiments' / 'claim' if folder is None else folder
-    return {r: json.loads((Path(folder) / f'{r}.json').read_text()) for r in REGIMES
+    names = (*REGIMES, 'round2')
+    return {r: json.loads((Path(folder) / f'{r}.json').read_text()) for r in names
             if (Path(folder) / f'{r}.json').is_file()}
 
 def report_markdown(results: dict) -> str:
@@ -485,7 +665,9 @@ def report_markdown(results: dict) -> str:
             'Generated by `python -m bsdual.claim collect` from the runs of `python -m bsdual.claim run`',
             '(protocol: lesson 15, first section). Do not edit: every number comes from the JSON files',
             'beside this one.']
-    body = [x for r in results for x in ('', f'## {REGIME_LABELS[r]}', '', results_markdown(results[r]))]
+    body = [x for r in results if r in REGIMES
+            for x in ('', f'## {REGIME_LABELS[r]}', '', results_markdown(results[r]))]
+    if 'round2' in results: body += ['', '## Round 2 (in-domain)', '', round2_markdown(results['round2'])]
     return '\n'.join(head + body)
 
 # %% ../nbs/95_claim.ipynb #40b6434e
@@ -498,6 +680,7 @@ def claim_parser() -> argparse.ArgumentParser:
     r.add_argument('--seeds', required=True, help='e.g. 0-7 or 0,2,4')
     r.add_argument('--arms', default=','.join(ARMS), help=f'comma list of {", ".join(ARMS)}')
     r.add_argument('--semi-epochs', type=int, default=None, help='semi stage length [the preset\'s]')
+    r.add_argument('--labels', type=int, default=None, help='labelled pairs [the preset\'s]')
     r.add_argument('--out', default='runs/claim')
     r.add_argument('--progress', action='store_true')
     d = sub.add_parser('diagnose', help='teachers and gradient norms of finished seeds')
@@ -527,10 +710,11 @@ def claim_main(argv=None) -> int:
     arms = [x.strip() for x in a.arms.split(',') if x.strip()]
     bad = [x for x in arms if x not in ARMS]
     if bad: p.error(f'--arms: unknown arm(s) {bad} (choose from {", ".join(ARMS)})')
-    try: seeds = parse_seeds(a.seeds)
+    try: seeds, _ = parse_seeds(a.seeds), point_dir(a.semi_epochs, a.labels)
     except ValueError as e: p.error(str(e))
+    if a.labels is not None and a.labels < 1: p.error(f'--labels: {a.labels}: must be at least 1')
     for s in seeds:
-        res = run_seed(a.out, a.regime, s, arms, a.semi_epochs, a.progress)
+        res = run_seed(a.out, a.regime, s, arms, a.semi_epochs, a.progress, labels=a.labels)
         print(f"{a.regime} seed {s}: {res['seconds']:.0f} s", flush=True)
     return 0
 

@@ -83,6 +83,8 @@ class Config:
     ema_decay: float = _f(0.99, "teacher = 'ema': weight of the old teacher in each step's average")
     unlabelled_bn: bool = _f(False, 'with aps and acs off: forward the unlabelled batches in train mode, '
                              'no loss, so BN statistics see them as the dual branch does (AdaBN control)')
+    pseudo_threshold: float = _f(0.0, "Omega: a pseudo-label counts only where its teacher's K >= Omega "
+                                 "(0: off, as in the paper's text; 0.8: its source's mask M_a)")
     # reflective mask
     mask_reflective: bool = _f(True, 'mask reflective pixels out of every loss')
     reflect_sat: float = _f(0.1, 'reflective if HSV saturation is below this ...')
@@ -216,6 +218,8 @@ def validate(c: Config, source: str = 'override') -> Config:
     _check(c.confnet_init in ('default', 'neutral'), 'confnet_init', f"{c.confnet_init!r}: choose default or neutral", source)
     _check(c.teacher in ('other', 'ema'), 'teacher', f"{c.teacher!r}: choose other or ema", source)
     _check(0.0 <= c.ema_decay < 1.0, 'ema_decay', f'{c.ema_decay}: must be in [0, 1)', source)
+    _check(0.0 <= c.pseudo_threshold < 1.0, 'pseudo_threshold',
+           f'{c.pseudo_threshold}: must be in [0, 1)', source)
     _check(c.cpu_heap in ('retain', 'system'), 'cpu_heap',
            f"{c.cpu_heap!r}: choose retain or system", source)
     _check(c.cost_head in ('table1', 'release'), 'cost_head', f"{c.cost_head!r}: choose table1 or release", source)

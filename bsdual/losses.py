@@ -10,7 +10,8 @@ from .unimodal import unimodal, log_unimodal
 
 # %% auto #0
 __all__ = ['smooth_l1', 'masked_mean', 'log_prob', 'keep_mask', 'gt_valid', 'conf_label', 'conf_loss', 'value_alpha',
-           'value_loss', 'cross_entropy', 'dist_loss', 'full_loss', 'head_weights', 'aps_loss', 'acs_loss', 'self_loss']
+           'value_loss', 'cross_entropy', 'dist_loss', 'full_loss', 'head_weights', 'teacher_mask', 'aps_loss',
+           'acs_loss', 'self_loss']
 
 # %% ../nbs/08_losses.ipynb #18548a82
 def smooth_l1(x):
@@ -87,13 +88,14 @@ def cross_entropy(logP, target):
     "Per-pixel cross-entropy -sum_s target * logP over the disparity axis: [B, S, H, W] -> [B, H, W]."
     return -(target * logP).sum(1)
 
-def _ce_to_target(logP, log_t, keep, stats=None):
-    "Mean CE of logP against exp(log_t) over `keep`; adds the target's mean entropy to `stats`."
+def _ce_to_target(logP, log_t, keep, stats=None, weight=None):
+    "Mean CE of logP against exp(log_t) over `keep`, times `weight`; adds its entropy to stats."
     t = log_t.exp()                                                          # [B, S, H, W]
+    w = (lambda x: x) if weight is None else (lambda x: weight * x)
     if stats is not None:
-        with torch.no_grad(): H_t = masked_mean(cross_entropy(log_t, t), keep)   # entropy of t
+        with torch.no_grad(): H_t = masked_mean(w(cross_entropy(log_t, t)), keep)   # entropy of t
         stats['entropy'] = stats.get('entropy', 0.0) + H_t.item()
-    return masked_mean(cross_entropy(logP.float(), t), keep)
+    return masked_mean(w(cross_entropy(logP.float(), t)), keep)
 
 def dist_loss(logP, Dgt, K, valid, mask=None, stats=None):
     "L_dist: CE of logP [B, S, H, W] against UG(Dgt, K) (gradient into K), mean over valid pixels."
@@ -150,14 +152,23 @@ def _zero(heads):
     "A constant 0 on the heads' device (the start of a sum of loss terms; attached to no graph)."
     return torch.zeros((), device=heads[-1]['D'].device)
 
+# %% ../nbs/08_losses.ipynb #110304aa
+def teacher_mask(K_t, omega: float = 0.0):
+    "M_t = [K_t >= Omega] as a float weight, teacher detached; None when Omega = 0 (off)."
+    if not omega: return None
+    if K_t is None: raise ValueError(f"pseudo_threshold = {omega}: needs the teacher's K (a Confnet)")
+    return (K_t.detach() >= omega).float()
+
 # %% ../nbs/08_losses.ipynb #59f41370
-def _aps_term(D_t, D_s, K_t, keep, adaptive):
+def _aps_term(D_t, D_s, K_t, keep, adaptive, M_t=None):
     "One APS direction, teacher t -> student s: K_t * smoothL1(D_s - D_t), teacher detached."
     l = smooth_l1(D_s.float() - D_t.detach().float())
     if adaptive: l = K_t.detach().float() * l
+    if M_t is not None: l = M_t * l                   # the threshold mask (below), if one is set
     return masked_mean(l, keep)
 
-def aps_loss(D_a, D_b, K_a, K_b, mask=None, adaptive: bool = True, bidirectional: bool = True):
+def aps_loss(D_a, D_b, K_a, K_b, mask=None, adaptive: bool = True, bidirectional: bool = True,
+             omega: float = 0.0):
     "L_APS (Eq. 6): A->B K_a·smoothL1(D_b - D_a) + B->A mirror; teachers detached; mean over unmasked pixels."
     _shape('D_b', D_b, 'D_a', D_a)
     if adaptive:
@@ -165,19 +176,20 @@ def aps_loss(D_a, D_b, K_a, K_b, mask=None, adaptive: bool = True, bidirectional
         _shape('K_a', K_a, 'D_a', D_a)
         if bidirectional: _shape('K_b', K_b, 'D_a', D_a)
     keep = keep_mask(None, mask, D_a)
-    loss = _aps_term(D_a, D_b, K_a, keep, adaptive)                      # A -> B
-    if bidirectional: loss = loss + _aps_term(D_b, D_a, K_b, keep, adaptive)  # B -> A
+    M_a, M_b = teacher_mask(K_a, omega), teacher_mask(K_b, omega) if bidirectional else None
+    loss = _aps_term(D_a, D_b, K_a, keep, adaptive, M_a)                      # A -> B
+    if bidirectional: loss = loss + _aps_term(D_b, D_a, K_b, keep, adaptive, M_b)  # B -> A
     return loss
 
 # %% ../nbs/08_losses.ipynb #cc216ae3
-def _acs_term(logP_s, D_t, K_s, keep, adaptive, stats=None):
+def _acs_term(logP_s, D_t, K_s, keep, adaptive, stats=None, M_t=None):
     "One ACS direction, teacher t -> student s: CE(logP_s, UG(D_t, K_s)), D_t and K_s detached."
     K = K_s.detach().float() if adaptive else None
     log_t = log_unimodal(D_t.detach().float(), K, logP_s.shape[1], static=not adaptive)  # [B,S,H,W]
-    return _ce_to_target(logP_s, log_t, keep, stats)
+    return _ce_to_target(logP_s, log_t, keep, stats, weight=M_t)
 
 def acs_loss(logP_a, logP_b, D_a, D_b, K_a, K_b, mask=None, adaptive: bool = True, bidirectional: bool = True,
-             stats=None):
+             stats=None, omega: float = 0.0):
     "L_ACS (Eq. 9): A->B CE(logP_b, UG(D_a, K_b)) + B->A mirror; D and K detached; mean over unmasked pixels."
     for n, x in (('logP_a', logP_a), ('logP_b', logP_b)):
         if not torch.is_tensor(x) or x.dim() != 4: raise ValueError(f'acs_loss: {n} must be [B, S, H, W], got {tuple(getattr(x, "shape", ()))}')
@@ -187,8 +199,9 @@ def acs_loss(logP_a, logP_b, D_a, D_b, K_a, K_b, mask=None, adaptive: bool = Tru
         _shape('K_b', K_b, 'D_a', D_a)
         if bidirectional: _shape('K_a', K_a, 'D_a', D_a)
     keep = keep_mask(None, mask, D_a)
-    loss = _acs_term(logP_b, D_a, K_b, keep, adaptive, stats)                       # A -> B
-    if bidirectional: loss = loss + _acs_term(logP_a, D_b, K_a, keep, adaptive, stats)  # B -> A
+    M_a, M_b = teacher_mask(K_a, omega), teacher_mask(K_b, omega) if bidirectional else None
+    loss = _acs_term(logP_b, D_a, K_b, keep, adaptive, stats, M_a)                       # A -> B
+    if bidirectional: loss = loss + _acs_term(logP_a, D_b, K_a, keep, adaptive, stats, M_b)  # B -> A
     return loss
 
 # %% ../nbs/08_losses.ipynb #7c3b7fd7
@@ -197,13 +210,15 @@ def self_loss(heads_a, heads_b, cfg, mask=None):
     if not heads_a or not heads_b: raise ValueError('self_loss: heads_a and heads_b must be non-empty lists of head dicts')
     a, b = heads_a[-1], heads_b[-1]
     for n, h in (('heads_a', a), ('heads_b', b)):
-        if (cfg.adaptive_aps and cfg.aps or cfg.adaptive_acs and cfg.acs) and 'K' not in h:
+        if (cfg.adaptive_aps and cfg.aps or cfg.adaptive_acs and cfg.acs or w) and 'K' not in h:
             raise ValueError(f"self_loss: {n}[-1] has no 'K' (pass the heads of a bsdual.confnet.Branch)")
     aps = acs = _zero(heads_a)
     st = {'entropy': 0.0}                                               # of the ACS targets
-    if cfg.aps: aps = aps_loss(a['D'], b['D'], a.get('K'), b.get('K'), mask, cfg.adaptive_aps, cfg.bidirectional)
+    w = cfg.pseudo_threshold                                          # Omega (0: off)
+    if cfg.aps: aps = aps_loss(a['D'], b['D'], a.get('K'), b.get('K'), mask, cfg.adaptive_aps, cfg.bidirectional,
+                               omega=w)
     if cfg.acs: acs = acs_loss(log_prob(a['C']), log_prob(b['C']), a['D'], b['D'], a.get('K'), b.get('K'), mask,
-                               cfg.adaptive_acs, cfg.bidirectional, stats=st)
+                               cfg.adaptive_acs, cfg.bidirectional, stats=st, omega=w)
     total = aps + acs
     if not total.requires_grad: total = total.detach().requires_grad_()   # both terms off: a 0 leaf, backward() is a no-op
     return total, {'aps': aps.item(), 'acs': acs.item(), 'acs_kl': acs.item() - st['entropy'],

@@ -4,7 +4,7 @@ import dataclasses, json, subprocess, sys
 from pathlib import Path
 import pytest
 
-from bsdual.claim import ARMS, REGIMES, load_results, readme_summary, report_markdown
+from bsdual.claim import ARMS, LATER_KEYS, REGIMES, load_results, readme_summary, report_markdown
 from bsdual.config import Config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -14,7 +14,7 @@ CLAIM = ROOT / 'experiments' / 'claim'
 @pytest.fixture(scope='module')
 def results():
     res = load_results(CLAIM)
-    assert set(res) == set(REGIMES), f'experiments/claim/ lacks {set(REGIMES) - set(res)}'
+    assert set(res) >= set(REGIMES), f'experiments/claim/ lacks {set(REGIMES) - set(res)}'
     return res
 
 
@@ -34,12 +34,14 @@ def test_the_readme_states_the_claim_as_its_files_give_it(results):
 
 def test_result_files_record_commit_precision_every_key_and_the_command(results):
     fields = {f.name for f in dataclasses.fields(Config)}
-    for r in results.values():
+    for r in (results[k] for k in REGIMES):
         assert r['precision'] == 'fp32'
         assert r['commits'] and all(len(c) >= 40 and c != 'unknown' for c in r['commits'])
         assert r['commands'] and all('bsdual.claim' in c or 'claim' in c for c in r['commands'])
-        for arm, cfg in r['config'].items():
-            assert set(cfg) >= fields - {'name'}, arm
+        for arm, cfg in r['config'].items():                  # keys added later: at their old value
+            assert set(cfg) >= fields - {'name'} - set(LATER_KEYS), arm
+    for k, v in LATER_KEYS.items():
+        assert getattr(Config(), k) == v
         for arm in r['family']:
             assert all(cfg_key in r['config'][arm] for cfg_key, _ in ARMS[arm].items())
             assert all(r['config'][arm][k] == v for k, v in ARMS[arm].items())
@@ -54,3 +56,16 @@ def test_claim_cli_refuses_bad_input(tmp_path):
                         '--out', str(tmp_path / 'o')], capture_output=True, text=True)
     assert r.returncode == 2 and 'no finished seed' in r.stderr
     assert not (tmp_path / 'o' / 'README.md').exists()
+
+
+def test_round2_points_record_commit_every_key_and_the_command(results):
+    fields = {f.name for f in dataclasses.fields(Config)}
+    fams = results.get('round2', {}).get('families', {})
+    ran = [p for f in fams.values() for p in f['points'].values() if p['run'] and p.get('round') != 1]
+    for p in ran:
+        assert p['commits'] and all(len(c) >= 40 and not c.endswith('+dirty') for c in p['commits'])
+        assert p['commands'] and all(c.startswith('python -m bsdual.claim run') for c in p['commands'])
+        for arm, cfg in p['config'].items():
+            assert set(cfg) >= fields - {'name'}, arm
+            assert cfg['precision'] == 'fp32', arm
+
