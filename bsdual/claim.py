@@ -19,8 +19,8 @@ __all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'LATER_KEYS', 'N_BINS', 'EN
            'sign_flip_test', 'bootstrap_ci', 'holm', 'spearman', 'pick_metrics', 'ece', 'seed_endpoints', 'decide',
            'compare', 'collect', 'claim_table', 'pick_table', 'teacher_table', 'diagnostics_table', 'findings',
            'claim_sentence', 'reliability_figure', 'results_markdown', 'readme_summary', 'collect_round2',
-           'round2_table', 'round2_sentence', 'round2_markdown', 'write_results', 'load_results', 'report_markdown',
-           'claim_parser', 'claim_main']
+           'round2_table', 'round2_sentence', 'round2_teachers', 'round2_not_run', 'round2_markdown', 'write_results',
+           'load_results', 'report_markdown', 'claim_parser', 'claim_main']
 
 # %% ../nbs/95_claim.ipynb #a2c15ae4
 ARMS = {
@@ -533,7 +533,9 @@ def _family(r1, runs, regime, name) -> dict:
                                      for s in seeds for a in need})
             pt['seconds'] = {s: sc[s]['seconds'] for s in seeds}
             pt['config'] = {a: sc[seeds[0]]['arms'][a]['config'] for a in need}
-            pt['teachers'] = {s: {a: sc[s]['arms'][a].get('teachers') for a in need} for s in seeds}
+            pt['teachers'] = {s: {a: (sc[s]['arms'][a].get('teachers') if a in need else
+                                      (r1.get('teachers') or {}).get(s, {}).get(a))
+                                  for a in (*arms, ref)} for s in seeds}
             ptests[str(v)] = {e: compare(per, arms, e, ref) for e in ENDPOINTS}
         points[str(v)] = pt
     if r1_value is not None:                                  # round 1's point of the curve
@@ -603,6 +605,25 @@ def round2_sentence(name: str, fam: dict) -> str:
                          f"seeds, Holm p {_pv(c['p_holm'])}: {c['decision']})")
     return f"**{ROUND2_LABELS[name]}.** " + ('; '.join(parts) if parts else 'not run') + '.'
 
+def round2_teachers(fam: dict) -> str:
+    "Per point and arm, means over seeds and branches: the final model on the unlabelled pairs."
+    head = ['point', 'arm', 'MAE on the unlabelled (px)', '>3 px (%)',
+            'wrong by >3 px with K > 0.5 (%)']
+    lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
+    for v, pt in fam['points'].items():
+        for a in (*fam['arms'], fam['ref']):
+            ts = [t[a] for t in (pt.get('teachers') or {}).values() if t.get(a)]
+            if not ts: continue
+            m = lambda k: float(np.mean([t[b][k] for t in ts for b in 'ab']))
+            lines.append(f"| {_POINT[fam['key']].format(v)} | {ARM_LABELS[a]} | {_f(m('mae'))} | "
+                         f"{_f(m('out3'), 2)} | {_f(m('confident_wrong'), 2)} |")
+    return '\n'.join(lines) if len(lines) > 2 else ''
+
+def round2_not_run(res: dict) -> list:
+    "The registered round-2 points that have not finished with every seed: [(family, point, done)]."
+    return [(n, v, p['seeds_done']) for n, f in res['families'].items()
+            for v, p in f['points'].items() if not p['run']]
+
 def round2_markdown(res: dict) -> str:
     "Round 2's report: a sentence and a table per family (primary endpoint), then >3 px."
     out = [f"Round 2, {REGIME_LABELS[res['regime']].lower()}, {len(res['seeds'])} seeds, "
@@ -610,10 +631,17 @@ def round2_markdown(res: dict) -> str:
     for name, fam in res['families'].items():
         out += [round2_sentence(name, fam), '', round2_table(fam), '',
                 f'Secondary, {ENDPOINTS["branch_out3"]}:', '', round2_table(fam, 'branch_out3'), '']
+        t = round2_teachers(fam)
+        if t: out += ['The final branches as teachers, on the unlabelled pairs (hidden GT):', '', t, '']
     cmds = sorted({c for f in res['families'].values() for p in f['points'].values()
                    for c in p.get('commands', [])})
     commits = sorted({c for f in res['families'].values() for p in f['points'].values()
                       for c in p.get('commits', [])})
+    todo = round2_not_run(res)
+    if todo: out += ['Registered and not run yet (reported as not run, never from fewer seeds): ' +
+                     '; '.join(f"{ROUND2_LABELS[n].split(':')[0].lower()}, "
+                               f"{_POINT[res['families'][n]['key']].format(v)} ({d} of "
+                               f"{len(res['seeds'])} seeds finished)" for n, v, d in todo) + '.', '']
     if cmds: out.append(f"Code {', '.join(c[:10] for c in commits)}; commands: "
                         + '; '.join(f'`{c}`' for c in cmds) + '.')
     return '\n'.join(out)

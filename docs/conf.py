@@ -9,7 +9,21 @@ from sphinx.highlighting import PygmentsBridge
 
 _cfg = get_config(os.environ.get('BSDUAL_DOCS_ROOT') or Path(__file__).resolve().parent.parent)
 project = _cfg.lib_name
-html_title = project
+
+
+def _project_meta(root: Path) -> tuple:
+    "(version, repository URL or '') of the project: `__version__` and pyproject's [project.urls]."
+    import tomllib
+    init = Path(_cfg.lib_path) / '__init__.py'
+    m = re.search(r"__version__\s*=\s*['\"]([^'\"]+)", init.read_text()) if init.is_file() else None
+    urls = tomllib.loads((root / 'pyproject.toml').read_text()).get('project', {}).get('urls', {})
+    repo = next((v for k, v in urls.items() if k.lower() in ('repository', 'source', 'homepage')), '')
+    return (m.group(1) if m else ''), repo
+
+
+version, _repo = _project_meta(Path(_cfg.config_path))
+release = version
+html_title = f'{project} {version}'.strip()  # the version in the header
 author = _cfg.get('author') or f'{project} developers'
 copyright = author
 
@@ -48,6 +62,8 @@ python_maximum_signature_line_length = 88  # long signatures: one parameter per 
 html_theme = 'sphinx_book_theme'
 html_theme_options = {'show_toc_level': 2, 'home_page_in_toc': True, 'use_download_button': False,
                       'use_fullscreen_button': False, 'show_navbar_depth': 1}
+if _repo:  # the repository button in the header, where pyproject.toml names the repository
+    html_theme_options |= {'repository_url': _repo, 'use_repository_button': True}
 html_context = {'default_mode': 'light'}  # else the theme logs "invalid theme mode" on file://
 html_static_path = ['_static']
 html_css_files = ['bsdual.css']

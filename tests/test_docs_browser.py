@@ -57,6 +57,9 @@ READ_PAGE = '''() => {
       caption: (f.querySelector('figcaption') || {}).innerText || '', alt: (img(f) || {}).alt || '',
       ok: !!img(f) && img(f).complete && img(f).naturalWidth > 0})),
     prose: prose.innerText,
+    warnings: all('article div.admonition.warning, article div.warning').length,
+    brand: (document.querySelector('.navbar-brand') || {}).innerText || '',
+    tableLinks: all('article table a[href]').map(a => a.href),
   };
 }'''
 MATHJAX = '() => window.MathJax && MathJax.startup ? MathJax.startup.promise.then(() => 1) : 0'
@@ -224,6 +227,22 @@ def test_lessons_have_toc_source_link_captions_and_fitting_code(crawl):
     problems += [f'{p.name}: alt {f["alt"]!r}' for p, f in figs if f['alt'].startswith('<Fig')]
     problems += [f'{p.name}: figure image did not load' for p, f in figs if not f['ok']]
     assert not problems, '\n'.join(problems)
+
+
+def test_no_page_carries_a_warning_and_the_header_names_the_version(crawl):
+    import bsdual
+    warned = [str(_rel(p)) for p, i in crawl.items() if i['warnings']]
+    assert not warned, f'pages with a warning box (a failed notebook is never published): {warned}'
+    unversioned = [str(_rel(p)) for p, i in crawl.items() if bsdual.__version__ not in i['brand']]
+    assert not unversioned, f'header without the version {bsdual.__version__}: {unversioned[:5]}'
+
+
+def test_the_course_table_of_the_home_page_links_every_lesson(crawl):
+    home = crawl[(SITE / 'index.html').resolve()]
+    linked = {t[0] for t in map(_local, home['tableLinks']) if t}
+    lessons = {p for p, i in crawl.items() if LESSON.match(i['h1'])}
+    missing = sorted(crawl[p]['h1'] for p in lessons - linked)
+    assert not missing, f'the course table does not link: {missing}'
 
 
 def test_lessons_link_symbols_to_the_api_pages(crawl):

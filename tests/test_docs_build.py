@@ -76,6 +76,8 @@ LESSON = [
     ('code', '#| hide\nimport os\nSECRET = "hidden-cell-source"\n'
              'N = 4 if os.environ.get("IN_TEST") else 400'),
     ('code', '#| export\ndef add(a, b):\n    "Add `a` and $b$."\n    return a + b'),
+    ('code', '#| export\nclass Thing:\n    "A thing."\n    def __init__(self, n: int): self.n = n'),
+    ('code', '#| export\ndef _helper(x):\n    "A private helper."\n    return x'),
     ('markdown', 'Eq. 1: $$D = \\sum_{d} d \\, P_d$$ and [`add`](/lesson.html#add) adds.'),
     ('code', '#| echo: false\nprint("echo-false-output", N)'),
     ('markdown', '## The curve\n\nA bent line drawn by matplotlib. It has three points.'),
@@ -170,6 +172,9 @@ def test_builder_renders_a_project(project):
     api = (site / 'api' / 'core.html').read_text()
     assert 'id="tinyproj.core.add"' in api and 'href="api/core.html#tinyproj.core.add"' in lesson
     assert '<span class="math notranslate nohighlight">\\(b\\)</span>' in api  # docstring's $b$
+    # a class is shown as a class (fastcore prints `def`); the API pages list public names only
+    assert 'class Thing(' in text and 'def Thing(' not in text
+    assert 'id="tinyproj.core.Thing"' in api and '_helper' not in api
     assert 'lesson' in (site / 'searchindex.js').read_text()
     # a notebook added later joins the course in file-name order; the others are not run again
     later = [('markdown', '# Added later\n\n> New.'), ('code', 'print(1)')]
@@ -181,12 +186,31 @@ def test_builder_renders_a_project(project):
     assert _nav((site / 'lesson.html').read_text()) == want  # an unchanged page's sidebar too
 
 
-def test_builder_reports_a_failing_notebook(project):
+def test_a_failing_notebook_fails_the_build_and_is_never_published(project):
+    assert _build(project).returncode == 0
+    index = (project / '_docs' / 'index.html').read_text()
     broken = [('markdown', '# Broken\n\n> Fails.'), ('code', 'assert 1 == 2, "boom"')]
     (project / 'nbs' / '02_broken.ipynb').write_text(_nb(broken))
     r = _build(project)
     assert r.returncode == 1, r.stdout + r.stderr
     assert '02_broken.ipynb' in r.stderr and 'boom' in r.stderr, r.stderr
-    page = _text((project / '_docs' / 'broken.html').read_text())
-    assert 'built without its outputs' in page and 'boom' in page
-    assert _build(project, '--keep-going').returncode == 0
+    assert not (project / '_docs' / 'broken.html').exists()
+    assert (project / '_docs' / 'index.html').read_text() == index   # the site is not touched
+    r = _build(project, '--keep-going')
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert 'published without 02_broken.ipynb' in r.stderr
+    assert not (project / '_docs' / 'broken.html').exists()
+    pages = [f.read_text() for f in (project / '_docs').rglob('*.html')]
+    assert pages and not any('boom' in p or 'Traceback' in p for p in pages)
+
+
+def test_the_course_table_names_and_links_every_notebook_as_the_sidebar_does():
+    "nbs/index.ipynb's course table: one row per numbered notebook, `[NN · Title](NN_x.ipynb)`."
+    def title(f):
+        return ''.join(json.loads(f.read_text())['cells'][0]['source']).splitlines()[0][2:]
+    index = json.loads((ROOT / 'nbs' / 'index.ipynb').read_text())
+    text = '\n'.join(''.join(c['source']) for c in index['cells'] if c['cell_type'] == 'markdown')
+    rows = re.findall(r'^\| \[(\d\d) · ([^\]]+)\]\((\d\d_\w+\.ipynb)\) \|', text, re.M)
+    want = [(f.name[:2], title(f), f.name) for f in sorted((ROOT / 'nbs').glob('[0-9][0-9]_*.ipynb'))]
+    assert rows == want
+

@@ -17,7 +17,8 @@
 
 With `--quarto` steps 1-2 are the same, then nbdev's `nbdev_docs` renders with Quarto
 (`_quarto.yml`) and the MathJax that both paths use is put beside the pages. A failing notebook
-still gets a page, with a warning; the build exits 1 (0 with `--keep-going`). Logs:
+fails the build: nothing is rendered or published, the build exits 1 and prints why. With
+`--keep-going` the other pages are published and the failed ones left out (exit 0). Logs:
 `_docs_exec/.logs/`.
 """
 from __future__ import annotations
@@ -192,6 +193,7 @@ def _api(cfg):
             except AttributeError: continue
             if len(parts) > 2 or len(parts) == 2 and not inspect.isclass(getattr(m, parts[0])):
                 continue  # documented: functions, classes and their members
+            if any(p.startswith('_') for p in parts): continue  # the API is the public names
             top.setdefault(parts[0], []).extend(parts[1:])
             anchors[url] = full
 
@@ -231,14 +233,17 @@ def _caption(md, given=''):
     return cap, re.sub(r'[`*_$\\{}]', '', re.sub(r'\[([^\]]*)\]\([^)]*\)', r'\1', cap))
 
 
-def _stage_nb(nb, page, docs, anchors, src_rel, status):
+def _as_class(md, classes):
+    "fastcore prints a class's signature as `def Name(...)`: `class Name(...)` for the classes."
+    return re.sub(r'^(```python\n)def (\w+)\(', lambda m: m.group(1) + ('class ' if m.group(2) in
+                  classes else 'def ') + m.group(2) + '(', md, flags=re.M)
+
+
+def _stage_nb(nb, page, docs, anchors, src_rel, classes=frozenset()):
     "One processed notebook -> the myst-nb notebook Sphinx renders."
     rel, doc, kind, title, desc = page
     link = f'{{download}}`Notebook source: {Path(src_rel).parent.name}/{rel} <{src_rel}>`'
     head = f'# {title}\n\n' + (f'> {desc}\n\n' if desc else '') + link
-    if status and not status['ok']:
-        head += (f'\n\n```{{warning}}\nThis page was built without its outputs: {rel} did not '
-                 f"run.\n```\n\n```text\n{status['message']}\n```")
     cells, last_md = [_md(head)], ''
     body = nb['cells'][1:] if nb['cells'] and nb['cells'][0]['cell_type'] == 'raw' else nb['cells']
     for c in body:
@@ -257,6 +262,7 @@ def _stage_nb(nb, page, docs, anchors, src_rel, status):
                 if 'text/markdown' not in o.get('data', {}): continue
                 s = _src(o['data']['text/markdown'])  # without nbdev's rule and [source] link:
                 s = re.sub(r'^\s*---\s*\n|\[source\]\([^)]*\)(\{[^}]*\})?', '', s)
+                s = _as_class(s, classes)
                 cells.append(_md(_md_links(s, docs, anchors)))
             if off('echo') or not lines: continue
             outs = []
@@ -296,9 +302,10 @@ def stage(cfg, status):
     "Write the Sphinx source folder `_docs_exec/_site/` (pages, API pages). -> the toctree"
     root, nbs = Path(cfg.config_path), Path(cfg.nbs_path)
     site = root / SITE
-    pages = _pages(cfg)
+    pages = [p for p in _pages(cfg) if status.get(str(p[0]), {}).get('ok', True)]  # failed: out
     docs = {p[0].stem: p[1] for p in pages} | {p[1]: p[1] for p in pages}
     mods, anchors = _api(cfg)
+    classes = {n for members in mods.values() for n, d, _ in members if d == 'autoclass'}
     files, exp = {}, {}  # exp: module -> (notebook, page) of the notebook that exports it
     for page in pages:
         rel, doc = page[0], page[1]
@@ -307,7 +314,7 @@ def stage(cfg, status):
         if m: exp.setdefault(f'{Path(cfg.lib_path).name}.{m.group(1)}', (rel, doc))
         nb = json.loads((root / PROC / rel).read_text())
         src_rel = os.path.relpath(nbs / rel, site)
-        staged = _stage_nb(nb, page, docs, anchors, src_rel, status.get(str(rel)))
+        staged = _stage_nb(nb, page, docs, anchors, src_rel, classes)
         files[f'{doc}.ipynb'] = json.dumps(staged, indent=1)
     order = [m for p in pages for m, (_, d) in exp.items() if d == p[1] and m in mods]
     order += sorted(set(mods) - set(order))
@@ -397,23 +404,25 @@ def main(argv=None):
     print(f'build_docs: executing the notebooks of {Path(cfg.nbs_path).name}/ ({how})', flush=True)
     status = execute_all(cfg, jobs=a.jobs, budget=a.budget, force=a.force, execute=not a.no_exec)
     t1 = time.time()
+    failed = [k for k, v in status.items() if not v['ok']]
+    for k in failed: print(f'build_docs: FAILED {k}: {status[k]["message"]}', file=sys.stderr)
+    if failed and not a.keep_going:                  # a failed notebook is never published
+        print(f'build_docs: {len(failed)} notebook(s) failed: nothing rendered, {out} unchanged '
+              f'(logs in {EXEC}/.logs/; --keep-going publishes the others)', file=sys.stderr)
+        return 1
     if a.quarto: build_quarto(cfg); rc = 0
     else:
         sys.path.insert(0, str(root))  # the API pages import the library
         rc = build_sphinx(cfg, out, stage(cfg, status), a.jobs)
-    failed = [k for k, v in status.items() if not v['ok']]
     ran = [v['seconds'] for v in status.values() if not v['cached']]
     slowest = f' (slowest {max(ran):.1f} s)' if ran else ''
     print(f'build_docs: {len(status)} notebooks ({len(status) - len(ran)} cached), '
           f'execution+processing {t1 - t0:.1f} s{slowest}, rendering {time.time() - t1:.1f} s '
           f'({"quarto" if a.quarto else "sphinx"}) -> {out}/index.html', flush=True)
-    for k in failed: print(f'build_docs: FAILED {k}: {status[k]["message"]}', file=sys.stderr)
     if rc:
         print(f'build_docs: sphinx-build failed (exit {rc})', file=sys.stderr); return 2
-    if failed and not a.keep_going:
-        print(f'build_docs: {len(failed)} notebook(s) failed; their pages carry a warning '
-              f'(logs in {EXEC}/.logs/)', file=sys.stderr)
-        return 1
+    if failed: print(f'build_docs: published without {", ".join(failed)} (--keep-going)',
+                     file=sys.stderr)
     return 0
 
 

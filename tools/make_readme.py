@@ -33,6 +33,7 @@ def render(nb_path=ROOT / 'nbs' / 'index.ipynb') -> str:
     for c in nb['cells']:
         src = ''.join(c['source'])
         if c['cell_type'] == 'markdown':
+            src = re.sub(r'\]\((\d\d_\w+\.ipynb)\)', r'](nbs/\1)', src)   # lesson links from the root
             parts.append(src.strip('\n').replace(CLAIM_MARK, claim_summary())); continue
         if c['cell_type'] != 'code': continue
         dirs, code = _directives(src)
