@@ -69,7 +69,10 @@ html_static_path = ['_static']
 html_css_files = ['bsdual.css']
 html_copy_source = False
 html_show_sourcelink = False
-html_show_search_summary = False  # summaries fetch() pages: forbidden on file:// (console errors)
+# Search results with a snippet: Sphinx fetch()es each page for it, which file:// forbids, so the
+# search page gets the pages' text in _static/search_texts.js (written after the build) and a
+# fetch() that answers from it.
+html_show_search_summary = True
 html_search_scorer = str(Path(__file__).parent / '_static' / 'scorer.js')
 html_last_updated_fmt = None
 
@@ -116,7 +119,50 @@ def _copy_mathjax(app, exc):
         copy_mathjax(Path(app.outdir) / '_static' / 'mathjax')
 
 
+_SEARCH_SHIM = '''
+(() => {
+  const root = new URL('.', document.baseURI).href, fetch0 = window.fetch.bind(window);
+  window.fetch = (u, o) => {
+    const key = new URL(u, document.baseURI).href.split(/[?#]/)[0].slice(root.length);
+    const text = (window.BSDUAL_TEXTS || {})[key];
+    if (text === undefined) return fetch0(u, o);
+    const main = document.createElement('div'); main.setAttribute('role', 'main');
+    main.textContent = text;
+    return Promise.resolve(new Response(main.outerHTML, {headers: {'Content-Type': 'text/html'}}));
+  };
+})();
+'''
+
+
+def _page_texts(outdir: Path, limit: int = 30000) -> dict:
+    "{page path: the visible text of its main article} of the built pages (search snippets)."
+    import html
+    out = {}
+    for f in sorted(outdir.rglob('*.html')):
+        rel = f.relative_to(outdir).as_posix()
+        if rel.startswith(('_', 'search.', 'genindex.')): continue
+        m = re.search(r'<article[^>]*>(.*?)</article>', f.read_text(), re.S)
+        body = re.sub(r'<(script|style)\b.*?</\1>|<a class="headerlink".*?</a>', '',
+                      m.group(1) if m else '', flags=re.S)
+        out[rel] = ' '.join(html.unescape(re.sub(r'<[^>]+>', ' ', body)).split())[:limit]
+    return out
+
+
+def _search_page(app, pagename, templatename, context, doctree):
+    if pagename == 'search': app.add_js_file('search_texts.js')   # this page only
+
+
+def _write_search_texts(app, exc):
+    if exc is not None or app.builder.format != 'html': return
+    import json
+    out = Path(app.outdir)
+    js = 'window.BSDUAL_TEXTS = ' + json.dumps(_page_texts(out)) + ';\n' + _SEARCH_SHIM
+    (out / '_static' / 'search_texts.js').write_text(js)
+
+
 def setup(app):
     app.connect('autodoc-process-docstring', _md_docstring)
+    app.connect('html-page-context', _search_page)
+    app.connect('build-finished', _write_search_texts)
     app.connect('build-finished', _copy_mathjax)
     return {'parallel_read_safe': True, 'parallel_write_safe': True}

@@ -208,8 +208,12 @@ def test_search_finds_the_ug_lesson(crawl, browser):
     page.goto((SITE / 'search.html').as_uri() + '?q=unimodal')
     page.wait_for_selector('#search-results ul.search li a', timeout=30_000)
     hits = page.eval_on_selector_all('#search-results ul.search li a', 'es => es.map(e => e.href)')
+    page.wait_for_selector('#search-results ul.search li p.context', timeout=30_000)
+    snippets = page.eval_on_selector_all('#search-results ul.search li p.context',
+                                         'es => es.map(e => e.innerText)')
     page.close()
     assert hits and _local(hits[0])[0] == _ug(crawl), f'first results {hits[:3]}'
+    assert snippets and 'unimodal' in snippets[0].lower(), f'snippets {snippets[:2]}'
 
 
 def test_lessons_have_toc_source_link_captions_and_fitting_code(crawl):
