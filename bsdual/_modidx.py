@@ -63,6 +63,7 @@ d = { 'settings': {'branch': 'main', 'doc_baseurl': '/', 'doc_host': '', 'git_ur
                               'bsdual.claim._mae_out3': ('claim.html#_mae_out3', 'bsdual/claim.py'),
                               'bsdual.claim._mean_sd': ('claim.html#_mean_sd', 'bsdual/claim.py'),
                               'bsdual.claim._over': ('claim.html#_over', 'bsdual/claim.py'),
+                              'bsdual.claim._point': ('claim.html#_point', 'bsdual/claim.py'),
                               'bsdual.claim._point_folder': ('claim.html#_point_folder', 'bsdual/claim.py'),
                               'bsdual.claim._pv': ('claim.html#_pv', 'bsdual/claim.py'),
                               'bsdual.claim._round1_done': ('claim.html#_round1_done', 'bsdual/claim.py'),

@@ -168,6 +168,9 @@ def run_seed(out, regime: str, seed: int, arms=tuple(ARMS), semi_epochs=None, pr
     res = {'regime': regime, 'seed': seed, 'commit': commit, 'precision': PRECISION,
            'command': command, 'n_test': len(data['test']), 'arms': dict(old)}
     res['arms']['warmup'] = {'config': cfg.to_dict(), **score_model(base['warmup'], data['test'])}
+    if old and seed_endpoints(old['warmup']) != seed_endpoints(res['arms']['warmup']):
+        raise RuntimeError(f"{f}: its arms started from another warm-up model (trained on another "
+                           f"machine?): they cannot be compared with new ones; move {root} away")
     for arm in arms:
         acfg = cfg.replace(**ARMS[arm])
         path = _train(acfg, root / 'runs' / arm, ('semi',), init=base['warmup'], progress=progress)
@@ -476,11 +479,11 @@ def readme_summary(results: dict) -> str:
     lines = [f'- {claim_sentence(results[r])}' for r in REGIMES if r in results]
     fams = results.get('round2', {}).get('families', {})
     lines += [f'- {round2_sentence(n, f)}' for n, f in fams.items()
-              if any(p['run'] and p.get('round') != 1 for p in f['points'].values())]
+              if any(p['run'] and not p.get('preset') for p in f['points'].values())]
     return '\n'.join(lines)
 
 # %% ../nbs/95_claim.ipynb #edb05f41
-ROUND2 = {   # family: (curve key or None, the points run in round 2, round 1's point, arms, ref)
+ROUND2 = {   # family: (curve key or None, the points, the preset's point, arms, ref)
     'semi_length': ('semi_epochs', (24, 60), 6, ('sup',), 'dual'),
     'threshold': (None, (None,), None, ('sup', 'dual'), 'dual_omega'),
     'labels': ('synth_labelled', (2, 4, 16), 8, ('sup',), 'dual'),
@@ -504,60 +507,66 @@ def _round2_scores(runs, regime, seeds, folder) -> dict:
         if f.is_file(): out[s] = json.loads(f.read_text())
     return out
 
-def _check_warmup(r1: dict, scores: dict, folder: str):
-    "Raise unless every seed's warm-up endpoints equal round 1's (the same model)."
+def _check_warmup(preset: dict, scores: dict, folder: str):
+    "Raise unless each seed's point starts from the warm-up of its preset-length arms."
     for s, sc in scores.items():
-        new, old = seed_endpoints(sc['arms']['warmup']), r1['per_seed'][s]['warmup']
-        if any(new[k] != old[k] for k in old):
-            raise ValueError(f'seed {s} ({folder or "preset"}): the warm-up model differs from round '
-                             f"1's ({new['branch_mae']} vs {old['branch_mae']} px): rerun round 1")
+        if s not in preset: continue
+        new, old = seed_endpoints(sc['arms']['warmup']), seed_endpoints(preset[s]['arms']['warmup'])
+        if new != old:
+            raise ValueError(f'seed {s} ({folder}): the warm-up model differs from the one of its '
+                             f"preset-length arms ({new['branch_mae']} vs {old['branch_mae']} px)")
 
-def _family(r1, runs, regime, name) -> dict:
+def _point(sc, seeds, arms, ref) -> dict:
+    "One point of a family: complete (every seed has every arm) or not, with its per-seed values."
+    need = (*arms, ref)
+    done = [s for s in seeds if s in sc and all(a in sc[s]['arms'] for a in need)]
+    pt = {'seeds_done': len(done), 'run': len(done) == len(seeds)}
+    if not pt['run']: return pt
+    get = lambda s, a, k, d: sc[s]['arms'][a].get(k, sc[s].get(k, d))
+    pt['per_seed'] = {s: {a: seed_endpoints(sc[s]['arms'][a]) for a in need} for s in seeds}
+    pt['commits'] = sorted({get(s, a, 'commit', 'unknown') for s in seeds for a in need})
+    pt['commands'] = sorted({get(s, a, 'command', '') for s in seeds for a in need})
+    pt['seconds'] = {s: sc[s]['seconds'] for s in seeds}
+    pt['config'] = {a: sc[seeds[0]]['arms'][a]['config'] for a in need}
+    pt['teachers'] = {s: {a: sc[s]['arms'][a].get('teachers') for a in need} for s in seeds}
+    return pt
+
+def _family(runs, regime, seeds, name) -> dict:
     "One round-2 family: per point the per-seed endpoints, the tests, Holm over the registered ones."
-    key, values, r1_value, arms, ref = ROUND2[name]
-    seeds, points, ptests = r1['seeds'], {}, {}
+    key, values, preset_value, arms, ref = ROUND2[name]
+    preset = _round2_scores(runs, regime, seeds, '')
+    points, ptests = {}, {}
     for v in values:
         folder = _point_folder(key, v)
         sc = _round2_scores(runs, regime, seeds, folder)
-        if key != 'synth_labelled': _check_warmup(r1, sc, folder)
-        need = [a for a in (*arms, ref) if key is not None or a not in r1['arms']]
-        done = [s for s in seeds if s in sc and all(a in sc[s]['arms'] for a in need)]
-        pt = {'seeds_done': len(done), 'run': len(done) == len(seeds)}
+        if key == 'semi_epochs': _check_warmup(preset, sc, folder)   # one warm-up per seed
+        points[str(v)] = pt = _point(sc, seeds, arms, ref)
+        if pt['run']: ptests[str(v)] = {e: compare(pt['per_seed'], arms, e, ref) for e in ENDPOINTS}
+    if preset_value is not None:                              # the preset's point of the curve
+        pt = _point(preset, seeds, arms, ref)
         if pt['run']:
-            per = {s: {a: (seed_endpoints(sc[s]['arms'][a]) if a in need else r1['per_seed'][s][a])
-                       for a in (*arms, ref)} for s in seeds}
-            pt['per_seed'] = per
-            pt['commits'] = sorted({sc[s]['arms'][a].get('commit', sc[s]['commit'])
-                                    for s in seeds for a in need})
-            pt['commands'] = sorted({sc[s]['arms'][a].get('command', sc[s]['command'])
-                                     for s in seeds for a in need})
-            pt['seconds'] = {s: sc[s]['seconds'] for s in seeds}
-            pt['config'] = {a: sc[seeds[0]]['arms'][a]['config'] for a in need}
-            pt['teachers'] = {s: {a: (sc[s]['arms'][a].get('teachers') if a in need else
-                                      (r1.get('teachers') or {}).get(s, {}).get(a))
-                                  for a in (*arms, ref)} for s in seeds}
-            ptests[str(v)] = {e: compare(per, arms, e, ref) for e in ENDPOINTS}
-        points[str(v)] = pt
-    if r1_value is not None:                                  # round 1's point of the curve
-        per = {s: {a: r1['per_seed'][s][a] for a in (*arms, ref)} for s in seeds}
-        points[str(r1_value)] = {'seeds_done': len(seeds), 'run': True, 'round': 1, 'per_seed': per}
+            pt['preset'] = True
+            ptests[str(preset_value)] = {e: compare(pt['per_seed'], arms, e, ref) for e in ENDPOINTS}
+        points[str(preset_value)] = pt
     tests = {}
-    for e in ENDPOINTS:                                       # Holm over every registered comparison
-        raw = {(v, a): (ptests[v][e][a]['p'] if v in ptests else 1.0)
-               for v in map(str, values) for a in arms}
-        adj = holm({f'{v}|{a}': p for (v, a), p in raw.items()})
-        tests[e] = {v: {a: {**ptests[v][e][a], 'p_holm': adj[f'{v}|{a}'],
-                            'decision': decide(ptests[v][e][a]['mean'], adj[f'{v}|{a}'])}
+    for e in ENDPOINTS:                                       # Holm over the registered comparisons
+        raw = {f'{v}|{a}': (ptests[str(v)][e][a]['p'] if str(v) in ptests else 1.0)
+               for v in values for a in arms}
+        adj = holm(raw)
+        tests[e] = {v: {a: {**ptests[v][e][a], 'p_holm': adj.get(f'{v}|{a}'),
+                            'decision': (decide(ptests[v][e][a]['mean'], adj[f'{v}|{a}'])
+                                         if f'{v}|{a}' in adj else 'outside the family')}
                         for a in arms} for v in ptests}
     order = sorted(points, key=lambda x: (x == 'None', float(x) if x != 'None' else 0))
     return {'key': key, 'arms': list(arms), 'ref': ref, 'points': {v: points[v] for v in order},
-            'tests': tests}
+            'tests': tests, 'n_seeds': len(seeds)}
 
-def collect_round2(runs, r1: dict) -> dict:
-    "Round 2 of the in-domain regime (lesson 15's registration) from `runs` and round 1's results."
-    fam = {n: _family(r1, runs, r1['regime'], n) for n in ROUND2}
-    return {'regime': r1['regime'], 'round': 2, 'seeds': r1['seeds'], 'precision': PRECISION,
-            'primary': PRIMARY, 'round1_commits': r1['commits'], 'families': fam}
+def collect_round2(runs, regime: str = 'in_domain', seeds=tuple(str(s) for s in range(8))) -> dict:
+    "Round 2 of `regime` (lesson 15's registration, seeds 0-7) from the scores in `runs`."
+    seeds = [str(s) for s in seeds]
+    fam = {n: _family(runs, regime, seeds, n) for n in ROUND2}
+    return {'regime': regime, 'round': 2, 'seeds': seeds, 'precision': PRECISION,
+            'primary': PRIMARY, 'families': fam}
 
 # %% ../nbs/95_claim.ipynb #eef97174
 _POINT = {'semi_epochs': '{} semi epochs', 'synth_labelled': '{} labelled pairs', None: 'the preset'}
@@ -570,24 +579,22 @@ def _mean_sd(per, arm, e=PRIMARY) -> str:
 def round2_table(fam: dict, endpoint: str = PRIMARY) -> str:
     "One family: per point and compared arm, both arms' mean ± sd, the difference, its tests, decision."
     ref, t = fam['ref'], fam['tests'][endpoint]
-    head = ['point', 'round', f'{ref}: mean ± sd', 'arm', 'arm: mean ± sd', f'{ref} - arm', '95 % CI',
+    head = ['point', f'{ref}: mean ± sd', 'arm', 'arm: mean ± sd', f'{ref} - arm', '95 % CI',
             f'{ref} better in', 'p (sign flip)', 'p (Holm)', 'decision']
     lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     for v, pt in fam['points'].items():
         where = _POINT[fam['key']].format(v)
         for a in fam['arms']:
             if not pt['run']:
-                lines.append(f"| {where} | 2 | — | {ARM_LABELS[a]} | — | not run ({pt['seeds_done']} "
-                             f"of 8 seeds finished) | | | | | |")
+                lines.append(f"| {where} | — | {ARM_LABELS[a]} | — | not run ({pt['seeds_done']} "
+                             f"of {fam['n_seeds']} seeds finished) | | | | | |")
                 continue
-            c = t.get(v, {}).get(a)
-            cells = [where, str(pt.get('round', 2)), _mean_sd(pt['per_seed'], ref, endpoint),
-                     ARM_LABELS[a], _mean_sd(pt['per_seed'], a, endpoint)]
-            if c is None: cells += ['(round 1: see its table)'] + [''] * 5
-            else:
-                n = len(c['diffs'])
-                cells += [f"{c['mean']:+.3f}", f"[{c['ci'][0]:+.3f}, {c['ci'][1]:+.3f}]",
-                          f"{c['better_in']} of {n}", _pv(c['p']), _pv(c['p_holm']), c['decision']]
+            c = t[v][a]
+            cells = [where, _mean_sd(pt['per_seed'], ref, endpoint),
+                     ARM_LABELS[a], _mean_sd(pt['per_seed'], a, endpoint),
+                     f"{c['mean']:+.3f}", f"[{c['ci'][0]:+.3f}, {c['ci'][1]:+.3f}]",
+                     f"{c['better_in']} of {len(c['diffs'])}", _pv(c['p']),
+                     '—' if c['p_holm'] is None else _pv(c['p_holm']), c['decision']]
             lines.append('| ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines)
 
@@ -598,11 +605,12 @@ def round2_sentence(name: str, fam: dict) -> str:
         where = _POINT[fam['key']].format(v)
         for a in fam['arms']:
             if not pt['run']: parts.append(f'{where}, {a}: not run'); continue
-            c = t.get(v, {}).get(a)
-            if c is None: continue
+            c = t[v][a]
+            p = (f"p {_pv(c['p'])}, outside the family" if c['p_holm'] is None else
+                 f"Holm p {_pv(c['p_holm'])}: {c['decision']}")
             parts.append(f"{where}: {ref} - {a} {c['mean']:+.3f} px (95 % CI [{c['ci'][0]:+.3f}, "
                          f"{c['ci'][1]:+.3f}], {ref} better in {c['better_in']} of {len(c['diffs'])} "
-                         f"seeds, Holm p {_pv(c['p_holm'])}: {c['decision']})")
+                         f"seeds, {p})")
     return f"**{ROUND2_LABELS[name]}.** " + ('; '.join(parts) if parts else 'not run') + '.'
 
 def round2_teachers(fam: dict) -> str:
@@ -648,9 +656,10 @@ def round2_markdown(res: dict) -> str:
 
 # %% ../nbs/95_claim.ipynb #da8c29ef
 def _round1_done(runs, regime) -> bool:
-    "Whether every seed folder of `regime` has round 1's dual branch (round 2 adds other arms there)."
+    "Whether every seed folder of `regime` has round 1's arms: its family and the dual branch."
     files = list(Path(runs, regime).glob('seed-*/scores.json'))
-    return bool(files) and all(REFERENCE in json.loads(f.read_text())['arms'] for f in files)
+    need = {*FAMILIES['controls'], REFERENCE}
+    return bool(files) and all(need <= set(json.loads(f.read_text())['arms']) for f in files)
 
 def _round2_started(runs, regime) -> bool:
     "Whether `runs` holds any round-2 point or arm of `regime`."
@@ -669,9 +678,8 @@ def write_results(runs, out) -> list:
         if not _round1_done(runs, r): continue              # keep the committed file of round 1
         (out / f'{r}.json').write_text(json.dumps(collect(runs, r), indent=1) + '\n')
         done.append(str(out / f'{r}.json'))
-    r1 = load_results(out).get('in_domain')
-    if r1 is not None and _round2_started(runs, 'in_domain'):
-        (out / 'round2.json').write_text(json.dumps(collect_round2(runs, r1), indent=1) + '\n')
+    if _round2_started(runs, 'in_domain'):
+        (out / 'round2.json').write_text(json.dumps(collect_round2(runs), indent=1) + '\n')
         done.append(str(out / 'round2.json'))
     if not done: raise FileNotFoundError(f'{runs}: no finished seed of any regime')
     results = load_results(out)
