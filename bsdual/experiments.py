@@ -25,7 +25,7 @@ __all__ = ['VARIANTS', 'SINGLE', 'ALIAS', 'TABLES', 'DEMO_TABLE', 'KEYS', 'PICK_
 
 # %% ../nbs/15_experiments.ipynb #ab17f56a
 VARIANTS = {
-    'none':     dict(aps=False, acs=False),                      # supervised only (Table VI 'w/o both')
+    'none':     dict(aps=False, acs=False),                      # supervised only (Table V 'w/o both')
     'aps':      dict(acs=False),                                 # APS only
     'acs':      dict(aps=False),                                 # ACS only
     'both':     dict(),                                          # the complete method (ACS & APS, bidirectional)
@@ -40,10 +40,10 @@ ALIAS = {'none-dual': 'none'}          # analysis row: the two supervised branch
 
 TABLES = {
     'II':   ('Comparison with classical and supervised stereo', [('SGM', 'sgm'), ('Stereo-UCL', 'stereo-ucl'), ('One supervised branch', 'none'), ('Dual branch, APS + ACS', 'both')]),
-    'VI':   ('APS and ACS', [('w/o both (baseline)', 'none'), ('w/ APS only', 'aps'), ('w/ ACS only', 'acs'), ('w/ both (complete)', 'both')]),
-    'VII':  ('Adaptive vs static supervision', [('SCS & SPS', 'scs_sps'), ('SCS & APS', 'scs_aps'), ('ACS & SPS', 'acs_sps'), ('ACS & APS', 'both')]),
-    'VIII': ('Unidirectional vs bidirectional', [('Unidirectional', 'uni'), ('Bidirectional', 'both')]),
-    'IX':   ('Joint vs separate learning (single branch)', [('Separate', 'separate'), ('Joint', 'none')]),
+    'V':    ('APS and ACS', [('w/o both (baseline)', 'none'), ('w/ APS only', 'aps'), ('w/ ACS only', 'acs'), ('w/ both (complete)', 'both')]),
+    'VI':   ('Adaptive vs static supervision', [('SCS & SPS', 'scs_sps'), ('SCS & APS', 'scs_aps'), ('ACS & SPS', 'acs_sps'), ('ACS & APS', 'both')]),
+    'VII':  ('Unidirectional vs bidirectional', [('Unidirectional', 'uni'), ('Bidirectional', 'both')]),
+    'VIII': ('Joint vs separate learning (single branch)', [('Separate', 'separate'), ('Joint', 'none')]),
 }
 DEMO_TABLE = ('Headline: classical vs supervised vs semi-supervised', [('SGM', 'sgm'), ('One supervised branch', 'none'),
               ('Two supervised branches, confident pick (analysis)', 'none-dual'), ('Dual branch, APS + ACS', 'both')])
@@ -149,7 +149,7 @@ def _summary(res: dict) -> dict:
     s = summarize(res['rows'], [k for k in KEYS if k in res['rows'][0]])
     return {**{k: s[k] for k in s}, 'scu': res.get('scu'), 'disagreement': res.get('disagreement')}
 
-def run_experiments(cfg: Config, out, tables=('II', 'VI', 'VII', 'VIII', 'IX'), progress=True, reuse=True) -> dict:
+def run_experiments(cfg: Config, out, tables=('II', 'V', 'VI', 'VII', 'VIII'), progress=True, reuse=True) -> dict:
     "Train and score everything `tables` need; save and return {'config', 'methods', 'tables', 'seconds'}."
     out = Path(out); out.mkdir(parents=True, exist_ok=True)
     t0, spec = time.time(), {t: TABLES[t] if t in TABLES else DEMO_TABLE for t in tables}
@@ -184,7 +184,7 @@ def _pm(s, k, d=2) -> str:
 def table_markdown(res: dict, t: str) -> str:
     "Markdown of table `t` of the results `res`."
     tab = res['tables'][t]
-    scu = t in ('VII', 'VIII', 'II', 'DEMO')
+    scu = t in ('VI', 'VII', 'II', 'DEMO')
     head = ['Method', '>1px (%)', '>2px (%)', '>3px (%)', 'MAE (px)', 'RMSE (px)', 'density (%)',
             '>3px, holes as errors (%)'] + (['SCU'] if scu else []) + ['p (MAE) vs last', 'p (>3px) vs last']
     name = tab['title'] if t == 'DEMO' else f"Table {t}: {tab['title']}"
@@ -504,7 +504,7 @@ def error_figure(res, data, cfg, methods, index=0):
     return show_error_maps(data['test'][index], {names.get(m, m): _disp(m, res, data, index, cfg) for m in methods})
 
 def confidence_figure(res, data, method='both', index=0):
-    "Fig. 8 style: disparity and confidence of both branches on one unlabelled pair."
+    "Fig. 9 style: disparity and confidence of both branches on one unlabelled pair."
     import matplotlib.pyplot as plt
     from bsdual.dual import predict_pair
     from bsdual.metrics import colorize_disparity, colorize_confidence
@@ -617,7 +617,7 @@ def demo_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog='bsdual demo', description='The CPU demo: SGM vs one supervised branch vs the semi-supervised '
                                 'dual branch (APS + ACS) on the embedded synthetic endoscopic data, trained end to end.')
     p.add_argument('--out', default='runs/demo', help='output folder (runs/, results.json, report/) [default: runs/demo]')
-    p.add_argument('--tables', default='DEMO', help="'DEMO' (headline), or a comma list of II,VI,VII,VIII,IX, or 'all'")
+    p.add_argument('--tables', default='DEMO', help="'DEMO' (headline), or a comma list of II,V,VI,VII,VIII, or 'all'")
     p.add_argument('--seeds', default=None, help="several seeds, e.g. 0-7 or 0,3,5: one run per seed in "
                    "OUT/seed-N, then the tables over seeds (OUT/multiseed.md) [default: --seed alone]")
     p.add_argument('--labels', default=None, help='numbers of labelled pairs, e.g. 2,4,8,16: the label-'

@@ -189,6 +189,9 @@ def _fold(conv, bn):
     return w, b
 
 _HAS_PW = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, '_convolution_pointwise')
+# oneDNN's bf16 convolutions need AVX512BW/VL/DQ or AVX-NE-CONVERT: elsewhere (an AVX2-only CPU)
+# the op raises, so torch's own bf16 convolutions run instead (asked of torch, never assumed)
+_HAS_PW = _HAS_PW and torch.ops.mkldnn._is_mkldnn_bf16_supported()
 _POINTWISE = torch.ops.mkldnn._convolution_pointwise if _HAS_PW else None   # conv + fused post-ops
 
 def _fusable(conv, x) -> bool:

@@ -209,12 +209,12 @@ def self_loss(heads_a, heads_b, cfg, mask=None):
     "L_self = L_APS + L_ACS (Eq. 10) on the two branches' final heads -> (total, dict of float terms)."
     if not heads_a or not heads_b: raise ValueError('self_loss: heads_a and heads_b must be non-empty lists of head dicts')
     a, b = heads_a[-1], heads_b[-1]
+    w = cfg.pseudo_threshold                                          # Omega (0: off)
     for n, h in (('heads_a', a), ('heads_b', b)):
         if (cfg.adaptive_aps and cfg.aps or cfg.adaptive_acs and cfg.acs or w) and 'K' not in h:
             raise ValueError(f"self_loss: {n}[-1] has no 'K' (pass the heads of a bsdual.confnet.Branch)")
     aps = acs = _zero(heads_a)
     st = {'entropy': 0.0}                                               # of the ACS targets
-    w = cfg.pseudo_threshold                                          # Omega (0: off)
     if cfg.aps: aps = aps_loss(a['D'], b['D'], a.get('K'), b.get('K'), mask, cfg.adaptive_aps, cfg.bidirectional,
                                omega=w)
     if cfg.acs: acs = acs_loss(log_prob(a['C']), log_prob(b['C']), a['D'], b['D'], a.get('K'), b.get('K'), mask,

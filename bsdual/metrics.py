@@ -171,6 +171,6 @@ def colorize_disparity(disp, vmax=None, vmin=0.0, cmap='magma') -> np.ndarray:
     return rgb
 
 def colorize_confidence(conf) -> np.ndarray:
-    "Confidence [H,W] in [0,1] -> uint8 grey RGB [H,W,3] (dark = low confidence, as in Fig. 8)."
+    "Confidence [H,W] in [0,1] -> uint8 grey RGB [H,W,3] (dark = low confidence, as in Fig. 9)."
     k = np.clip(np.nan_to_num(to_numpy(conf)), 0, 1)
     return np.repeat((k * 255 + 0.5).astype(np.uint8)[..., None], 3, -1)

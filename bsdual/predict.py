@@ -246,7 +246,7 @@ def read_calib(path) -> dict:
 
 # %% ../nbs/14_predict.ipynb #22f251b1
 def show_sample(sample: dict, result: dict, title: str | None = None, max_disp: float | None = None):
-    "A matplotlib figure of one sample: left, GT, prediction, |error| (Figs. 6/9) and confidence (Fig. 8)."
+    "One sample as a figure: left, GT, prediction, |error| (Figs. 6/8), confidence (Fig. 9)."
     import matplotlib.pyplot as plt
     d = np.asarray(result['disp'], np.float32)
     has_gt = 'disp' in sample and 'valid' in sample
@@ -269,7 +269,7 @@ def show_sample(sample: dict, result: dict, title: str | None = None, max_disp: 
     return fig
 
 def show_error_maps(sample: dict, preds: dict, ncols: int | None = None):
-    "Fig. 6 / 9 style: the left image, then one |error| map per method of `preds` ({name: disparity [H,W]})."
+    "Figs. 6/8 style: left image, then one |error| map per method of `preds` ({name: disp [H,W]})."
     import matplotlib.pyplot as plt
     gt, v = sample['disp'].numpy(), sample['valid'].numpy()
     fig, ax = plt.subplots(1, len(preds) + 1, figsize=(2.8 * (len(preds) + 1), 2.4), squeeze=False)

@@ -107,8 +107,13 @@ def test_bf16_micro_training_and_inference(tmp_path, monkeypatch):
     assert p16.precision.name == 'bf16'
     o16, o32 = p16.predict(l, r), Predictor.from_checkpoint(res['model'], precision='fp32').predict(l, r)
     assert o16['disp'].dtype == o16['conf'].dtype == torch.float32 and o16['disp'].shape == (37, 53)
-    assert (o16['disp'] - o32['disp']).abs().mean() < 0.2                # micro (S=16), a few steps
-    assert (o16['conf'] - o32['conf']).abs().mean() < 0.02
+    # each branch against itself: the pick (larger mean K) may flip between precisions when the two
+    # branches' K are nearly equal (a few steps of micro), and then D moves by the branches' gap
+    for b in 'ab':
+        q16, q32 = (Predictor(getattr(p16.model, b), p16.cfg, 'branch', precision=x).predict(l, r)
+                    for x in ('bf16', 'fp32'))
+        assert (q16['disp'] - q32['disp']).abs().mean() < 0.2            # micro (S=16), a few steps
+        assert (q16['conf'] - q32['conf']).abs().mean() < 0.02
 
 
 def test_resume_may_change_the_precision(tmp_path, has_bf16):
