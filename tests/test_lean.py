@@ -229,7 +229,11 @@ def test_lean_training_is_bit_identical_to_plain_at_each_precision(recompute, pr
 
 def test_fused_bf16_inference_matches_unfused():
     "bf16 inference on a CPU: conv (+ skip) + ReLU as one oneDNN call rounds once instead of three times."
-    if fm._POINTWISE is None: pytest.skip('this torch build has no oneDNN')
+    if fm._POINTWISE is None:
+        why = ('this torch build has no oneDNN' if not torch.backends.mkldnn.is_available() else
+               "oneDNN's bfloat16 convolutions need AVX512BW/VL/DQ or AVX-NE-CONVERT, which this CPU "
+               'lacks (torch.ops.mkldnn._is_mkldnn_bf16_supported() is False)')
+        pytest.skip(why)
     cfg = load_preset('micro')
     torch.manual_seed(0)
     m = use_fast(Branch(cfg).train())
