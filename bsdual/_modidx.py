@@ -97,6 +97,7 @@ d = { 'settings': {'branch': 'main', 'doc_baseurl': '/', 'doc_host': '', 'git_ur
                               'bsdual.claim.results_markdown': ('claim.html#results_markdown', 'bsdual/claim.py'),
                               'bsdual.claim.round2_markdown': ('claim.html#round2_markdown', 'bsdual/claim.py'),
                               'bsdual.claim.round2_not_run': ('claim.html#round2_not_run', 'bsdual/claim.py'),
+                              'bsdual.claim.round2_replication': ('claim.html#round2_replication', 'bsdual/claim.py'),
                               'bsdual.claim.round2_sentence': ('claim.html#round2_sentence', 'bsdual/claim.py'),
                               'bsdual.claim.round2_table': ('claim.html#round2_table', 'bsdual/claim.py'),
                               'bsdual.claim.round2_teachers': ('claim.html#round2_teachers', 'bsdual/claim.py'),

@@ -19,8 +19,8 @@ __all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'LATER_KEYS', 'N_BINS', 'EN
            'sign_flip_test', 'bootstrap_ci', 'holm', 'spearman', 'pick_metrics', 'ece', 'seed_endpoints', 'decide',
            'compare', 'collect', 'claim_table', 'pick_table', 'teacher_table', 'diagnostics_table', 'findings',
            'claim_sentence', 'reliability_figure', 'results_markdown', 'readme_summary', 'collect_round2',
-           'round2_table', 'round2_sentence', 'round2_teachers', 'round2_not_run', 'round2_markdown', 'write_results',
-           'load_results', 'report_markdown', 'claim_parser', 'claim_main']
+           'round2_table', 'round2_sentence', 'round2_replication', 'round2_teachers', 'round2_not_run',
+           'round2_markdown', 'write_results', 'load_results', 'report_markdown', 'claim_parser', 'claim_main']
 
 # %% ../nbs/95_claim.ipynb #a2c15ae4
 ARMS = {
@@ -477,8 +477,9 @@ def results_markdown(res: dict) -> str:
 def readme_summary(results: dict) -> str:
     "The README's paragraph on the claim: one sentence per regime and round-2 family that ran."
     lines = [f'- {claim_sentence(results[r])}' for r in REGIMES if r in results]
-    fams = results.get('round2', {}).get('families', {})
-    lines += [f'- {round2_sentence(n, f)}' for n, f in fams.items()
+    r2 = results.get('round2')
+    if r2 and round2_replication(r2): lines.append(f'- {round2_replication(r2)}')
+    lines += [f'- {round2_sentence(n, f)}' for n, f in (r2 or {}).get('families', {}).items()
               if any(p['run'] and not p.get('preset') for p in f['points'].values())]
     return '\n'.join(lines)
 
@@ -613,6 +614,19 @@ def round2_sentence(name: str, fam: dict) -> str:
                          f"seeds, {p})")
     return f"**{ROUND2_LABELS[name]}.** " + ('; '.join(parts) if parts else 'not run') + '.'
 
+def round2_replication(res: dict) -> str:
+    "Round 1's in-domain dual vs sup, rerun in round 2 (another machine): one sentence, or ''."
+    fam = res['families']['semi_length']
+    v = str(ROUND2['semi_length'][2])
+    if not fam['points'].get(v, {}).get('run'): return ''
+    c, n = fam['tests'][PRIMARY][v]['sup'], len(res['seeds'])
+    side = 'higher' if c['mean'] > 0 else 'lower'
+    k = sum((x > 0) if c['mean'] > 0 else (x < 0) for x in c['diffs'])
+    return (f"**Round 1's in-domain comparison, rerun in round 2 on another machine** ({n} seeds, "
+            f"new warm-ups; reported, not decided on): the dual branch's branch MAE is {side} than "
+            f"supervision's in {k} of {n} seeds (dual - sup {c['mean']:+.3f} px, 95 % CI "
+            f"[{c['ci'][0]:+.3f}, {c['ci'][1]:+.3f}], sign-flip p {_pv(c['p'])}).")
+
 def round2_teachers(fam: dict) -> str:
     "Per point and arm, means over seeds and branches: the final model on the unlabelled pairs."
     head = ['point', 'arm', 'MAE on the unlabelled (px)', '>3 px (%)',
@@ -636,6 +650,8 @@ def round2_markdown(res: dict) -> str:
     "Round 2's report: a sentence and a table per family (primary endpoint), then >3 px."
     out = [f"Round 2, {REGIME_LABELS[res['regime']].lower()}, {len(res['seeds'])} seeds, "
            f"{res['precision']}; {ENDPOINTS[PRIMARY]}.", '']
+    rep = round2_replication(res)
+    if rep: out += [rep, '']
     for name, fam in res['families'].items():
         out += [round2_sentence(name, fam), '', round2_table(fam), '',
                 f'Secondary, {ENDPOINTS["branch_out3"]}:', '', round2_table(fam, 'branch_out3'), '']

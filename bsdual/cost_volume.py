@@ -8,25 +8,28 @@ import torch
 import torch.nn.functional as F
 
 # %% auto #0
-__all__ = ['shift_mask', 'shifted_right', 'concat_parts', 'concat_volume', 'gwc_band', 'gwc_volume', 'feature_volume']
+__all__ = ['shifted_right', 'shift_mask', 'concat_parts', 'concat_volume', 'gwc_band', 'gwc_volume', 'feature_volume']
 
 # %% ../nbs/04_cost_volume.ipynb #957de6c7
-def _check(fl, fr, D):
-    if fl.dim() != 4 or fl.shape != fr.shape:
-        raise ValueError(f"fl and fr must be [B, C, H, W] of the same shape, got {tuple(fl.shape)} and {tuple(fr.shape)}")
-    if D < 1:
-        raise ValueError(f"D (number of disparities) must be >= 1, got {D}")
+def shifted_right(fr: torch.Tensor, D: int) -> torch.Tensor:
+    "F_r(x - s) for every s as [B, C, D, H, W], zero where x < s (vectorised)."
+    W = fr.shape[-1]
+    win = F.pad(fr, (D - 1, 0)).unfold(-1, W, 1)   # [B, C, H, D, W], window k = shift D-1-k
+    return win.flip(3).permute(0, 1, 3, 2, 4)                # [B, C, D, H, W]
 
+# %% ../nbs/04_cost_volume.ipynb #d1d30482
 def shift_mask(D: int, W: int, device=None) -> torch.Tensor:
     "Bool [D, W]: True where x >= s, i.e. where F_r(x - s) exists."
     s = torch.arange(D, device=device)[:, None]
     return torch.arange(W, device=device)[None] >= s
 
-def shifted_right(fr: torch.Tensor, D: int) -> torch.Tensor:
-    "F_r(x - s) for every s as [B, C, D, H, W], zero where x < s (vectorised)."
-    W = fr.shape[-1]
-    win = F.pad(fr, (D - 1, 0)).unfold(-1, W, 1)             # [B, C, H, D, W], window k = shift D-1-k
-    return win.flip(3).permute(0, 1, 3, 2, 4)                # [B, C, D, H, W]
+# %% ../nbs/04_cost_volume.ipynb #25617cae
+def _check(fl, fr, D):
+    if fl.dim() != 4 or fl.shape != fr.shape:
+        raise ValueError(f"fl and fr must be [B, C, H, W] of the same shape, got "
+                         f"{tuple(fl.shape)} and {tuple(fr.shape)}")
+    if D < 1:
+        raise ValueError(f"D (number of disparities) must be >= 1, got {D}")
 
 def concat_parts(fl: torch.Tensor, fr: torch.Tensor, D: int):
     "The two halves of C_concat: F_l(x) and F_r(x - s), each [B, C, D, H, W], zero where x < s."
@@ -35,13 +38,15 @@ def concat_parts(fl: torch.Tensor, fr: torch.Tensor, D: int):
     m = shift_mask(D, W, fl.device).to(fl.dtype)[:, None]    # [D, 1, W]
     return fl[:, :, None] * m, shifted_right(fr, D)
 
+# %% ../nbs/04_cost_volume.ipynb #1b9d67e3
 def concat_volume(fl: torch.Tensor, fr: torch.Tensor, D: int) -> torch.Tensor:
     "C_concat of Eq. 1: [B, 2C, D, H, W], zero where x < s."
     return torch.cat(concat_parts(fl, fr, D), 1)             # [B, 2C, D, H, W]
 
 # %% ../nbs/04_cost_volume.ipynb #0d4537d0
 def _band_block(W: int, D: int) -> int:
-    "Left columns per block of the band product: the largest of 32, 16, 8, 4 that divides W (else D)."
+    ("Left columns per block of the band product: the largest of 32, 16, 8, 4 that divides W "
+     "(else D).")
     return next((t for t in (32, 16, 8, 4) if W % t == 0), D)
 
 def gwc_band(fl, fr, D: int, groups: int, block: int | None = None) -> torch.Tensor:
@@ -60,9 +65,12 @@ def gwc_band(fl, fr, D: int, groups: int, block: int | None = None) -> torch.Ten
     prod = torch.matmul(l, r)                                # [B, G, H, nb, T, T+D-1], contiguous
     # entry (i, j) pairs x = x0+i with x' = x0+T-1-j; x' = x-s  <=>  j = T-1-i+s: a strided band
     st = prod.stride()
-    return prod.as_strided((B, groups, H, nb, T, D), (*st[:4], st[4] - 1, 1), prod.storage_offset() + T - 1)
+    return prod.as_strided((B, groups, H, nb, T, D), (*st[:4], st[4] - 1, 1),
+                           prod.storage_offset() + T - 1)
 
-def gwc_volume(fl: torch.Tensor, fr: torch.Tensor, D: int, groups: int, block: int | None = None) -> torch.Tensor:
+# %% ../nbs/04_cost_volume.ipynb #74d35fcc
+def gwc_volume(fl: torch.Tensor, fr: torch.Tensor, D: int, groups: int,
+               block: int | None = None) -> torch.Tensor:
     "C_group of Eq. 2: mean over each group's channels of F_l(x) * F_r(x-s), [B, G, D, H, W]."
     band = gwc_band(fl, fr, D, groups, block)                # [B, G, H, nb, T, D]
     B, G, H, nb, T, _ = band.shape
@@ -71,13 +79,15 @@ def gwc_volume(fl: torch.Tensor, fr: torch.Tensor, D: int, groups: int, block: i
 
 # %% ../nbs/04_cost_volume.ipynb #eba00d60
 def feature_volume(fl, fr, gl, gr, D: int, groups: int) -> torch.Tensor:
-    "C_feat = concat(C_concat(gl, gr), C_group(fl, fr)): [B, 2·Cc + G, D, H, W], in channels_last_3d layout."
+    ("C_feat = concat(C_concat(gl, gr), C_group(fl, fr)): [B, 2·Cc + G, D, H, W], in "
+     "channels_last_3d layout.")
     band = gwc_band(fl, fr, D, groups)                       # [B, G, H, nb, T, D]
     B, G, H, nb, T, _ = band.shape
     W = fl.shape[-1]
-    if nb * T != W:                                          # padded blocks: plain concat, then the layout
+    if nb * T != W:                            # padded blocks: plain concat, then the layout
         v = torch.cat([concat_volume(gl, gr, D), gwc_volume(fl, fr, D, groups)], 1)
         return v.contiguous(memory_format=torch.channels_last_3d)
-    parts = [p.permute(0, 2, 3, 4, 1).reshape(B, D, H, nb, T, -1) for p in concat_parts(gl, gr, D)]  # views
-    v = torch.cat([*parts, band.permute(0, 5, 2, 3, 4, 1)], -1)   # [B, D, H, nb, T, 2Cc + G]: one copy
-    return v.view(B, D, H, W, -1).permute(0, 4, 1, 2, 3)     # [B, 2Cc + G, D, H, W], channels_last_3d
+    parts = [p.permute(0, 2, 3, 4, 1).reshape(B, D, H, nb, T, -1)
+             for p in concat_parts(gl, gr, D)]               # views
+    v = torch.cat([*parts, band.permute(0, 5, 2, 3, 4, 1)], -1)  # [B, D, H, nb, T, 2Cc+G]: one copy
+    return v.view(B, D, H, W, -1).permute(0, 4, 1, 2, 3)   # [B, 2Cc + G, D, H, W], channels_last_3d

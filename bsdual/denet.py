@@ -23,11 +23,13 @@ def conv_bn3d(cin: int, cout: int, stride: int = 1, relu: bool = True) -> ConvBN
     if relu: layers.append(nn.ReLU(inplace=True))
     return ConvBN(*layers)
 
+# %% ../nbs/05_denet.ipynb #137a6065
 def deconv_bn3d(cin: int, cout: int) -> ConvBN:
     "`deconv3d*` of Table I: stride-2 transposed 3x3x3 conv + BN, no ReLU (doubles D, H, W)."
     return ConvBN(nn.ConvTranspose3d(cin, cout, 3, 2, 1, output_padding=1, bias=False),
                   nn.BatchNorm3d(cout))
 
+# %% ../nbs/05_denet.ipynb #b04cce38
 class ResBlock3d(nn.Module):
     "Residual 3D block: two conv3d+BN (ReLU between), identity shortcut, ReLU after the sum."
     def __init__(self, c: int):
@@ -98,12 +100,13 @@ def interp_matrix(n_out: int, n_in: int, device=None, dtype=torch.float32) -> to
     A[torch.arange(n_out), i1] += l1
     return A.to(device=device, dtype=dtype)
 
+# %% ../nbs/05_denet.ipynb #ee323cee
 def upsample_cost(c: torch.Tensor, S: int, H: int, W: int) -> torch.Tensor:
     "Trilinear upsampling of a head's cost [B, 1, S/4, H/4, W/4] to C [B, S, H, W] (channels_last)."
     B = c.shape[0]
     return _upsample_lastdim(c, *_interp(c, S, H, W)).view(B, H, W, S).permute(0, 3, 1, 2)
 
-# %% ../nbs/05_denet.ipynb #ee323cee
+# %% ../nbs/05_denet.ipynb #8ae4a72b
 def _interp(c, S, H, W):
     "The three 1D interpolation matrices (disparity, rows, columns) for a [B, 1, d, h, w] cost."
     d, h, w = c.shape[-3:]
@@ -117,16 +120,18 @@ def _upsample_lastdim(c, A_s, A_h, A_w):
     x = A_h @ x                                              # [B, d, H, W]
     return x.reshape(B, d, -1).transpose(1, 2) @ A_s.T       # [B, H*W, S]
 
-# %% ../nbs/05_denet.ipynb #086d6da7
+# %% ../nbs/05_denet.ipynb #ddd3d572
 def disparity_probability(C: torch.Tensor) -> torch.Tensor:
     "Eq. 3: P = softmax(-C) over the disparity axis (dim 1) of C [B, S, H, W]."
     return torch.softmax(-C, 1)
 
+# %% ../nbs/05_denet.ipynb #086d6da7
 def disparity_regression(P: torch.Tensor) -> torch.Tensor:
     "Eq. 4: `D = sum_s s P(s)`, for P [B, S, H, W] -> D [B, H, W]."
     s = torch.arange(P.shape[1], device=P.device, dtype=P.dtype)
     return torch.einsum('s,bshw->bhw', s, P)
 
+# %% ../nbs/05_denet.ipynb #f27863bf
 @keep_float32                                  # Eqs. 3-4 stay float32 under autocast (appendix 91)
 def head_outputs(c: torch.Tensor, S: int, H: int, W: int) -> dict:
     "A head's cost [B,1,S/4,H/4,W/4] -> {'C', 'P' (Eq. 3): [B,S,H,W], 'D' (Eq. 4): [B,H,W]}."
@@ -188,11 +193,13 @@ DEnet.check_input = _check_input
 
 # %% ../nbs/05_denet.ipynb #6d4bfd98
 def last_two_layers(self) -> tuple:
-    "(conv, its BN) and the final `conv3d**`: the last U-Net's output layer (Table I) or the head's."
+    ("(conv, its BN) and the final `conv3d**`: the last U-Net's output layer (Table I) or the "
+     "head's.")
     head = self.heads[-1].net
     first = head[0] if len(head) == 2 else self.unets[-1].out      # release head / Table I
     return (first[0], first[1]), head[-1]
 
+# %% ../nbs/05_denet.ipynb #0069e104
 def reset_last_layers(self, seed: int):
     "Re-draw the last two conv3d layers (and the BN between them) from `seed` (dual-branch init)."
     g = torch.Generator().manual_seed(int(seed))

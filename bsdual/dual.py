@@ -16,12 +16,10 @@ __all__ = ['pipeline_figure', 'seeded_branch', 'branch_from_pretrained', 'DualBr
 # %% ../nbs/09_dual.ipynb #7220e2c2
 def pipeline_figure():
     "The dual-branch pipeline, with the A -> B direction of APS and ACS and its stop-gradients."
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(11, 5.2))
+    import matplotlib.pyplot as plt; fig, ax = plt.subplots(figsize=(11, 5.2))
     ax.set(xlim=(0, 13.2), ylim=(-0.5, 6.3)); ax.axis('off')
-    def box(x, y, t, c):
-        ax.text(x, y, t, ha='center', va='center', fontsize=9,
-                bbox=dict(boxstyle='round,pad=0.35', fc=c, ec='0.3'))
+    def box(x, y, t, c): ax.text(x, y, t, ha='center', va='center', fontsize=9,
+                                 bbox=dict(boxstyle='round,pad=0.35', fc=c, ec='0.3'))
     def arrow(p, q, dashed=False, text=None, color='0.2', dy=0.18, rad=0.0):
         ax.annotate('', xy=q, xytext=p, arrowprops=dict(arrowstyle='-|>', lw=1.2, color=color,
                     ls=(0, (4, 3)) if dashed else '-', shrinkA=0, shrinkB=0,
@@ -41,13 +39,12 @@ def pipeline_figure():
         arrow((8.35, yk), (9.2, yk))
     box(11.9, 3.75, 'APS, A$\\to$B (Eq. 6)\n$K_a \\cdot$ smoothL1$(D_b - D_a)$', '#e5f5e0')
     box(11.9, 2.25, 'ACS, A$\\to$B (Eq. 9)\nCE$(P_b,\\ $UG$(D_a, K_b))$', '#e5f5e0')
-    g = 'tab:green'
-    arrow((9.8, 4.45), (10.55, 3.95), dashed=True, color=g)        # D_a teacher -> APS
-    arrow((9.8, 5.55), (10.75, 4.05), dashed=True, color=g)        # K_a -> APS
-    arrow((9.8, 4.35), (10.6, 2.5), dashed=True, color=g)          # D_a teacher -> ACS
-    arrow((9.8, 1.7), (10.55, 3.5))                                # D_b student -> APS
-    arrow((7.75, 1.3), (10.65, 2.0), rad=0.3)                      # P_b student -> ACS
-    arrow((9.8, 0.5), (10.8, 1.95), dashed=True, color=g)          # K_b -> ACS
+    g = 'tab:green'; arrow((9.8, 4.45), (10.55, 3.95), dashed=True, color=g)  # D_a teacher -> APS
+    arrow((9.8, 5.55), (10.75, 4.05), dashed=True, color=g)                   # K_a -> APS
+    arrow((9.8, 4.35), (10.6, 2.5), dashed=True, color=g)                     # D_a teacher -> ACS
+    arrow((9.8, 1.7), (10.55, 3.5))                                           # D_b student -> APS
+    arrow((7.75, 1.3), (10.65, 2.0), rad=0.3)                                 # P_b student -> ACS
+    arrow((9.8, 0.5), (10.8, 1.95), dashed=True, color=g)                     # K_b -> ACS
     ax.text(11.9, 1.2, 'B$\\to$A: the mirror image\n(teacher B, student A)', ha='center',
             fontsize=8, color='0.3')
     ax.plot([], [], '-', color='0.2', label='gradient flows back along it')
@@ -55,9 +52,7 @@ def pipeline_figure():
             label='detached: no gradient (Confnet input; teacher D, and K, in APS/ACS)')
     ax.legend(loc='lower left', fontsize=7.5, frameon=False, bbox_to_anchor=(0.0, -0.07))
     ax.set_title('BSDual-CNN: two branches (DEnet + Confnet each), '
-                 'supervising each other on unlabelled pairs', fontsize=10)
-    fig.tight_layout()
-    return fig
+        'supervising each other on unlabelled pairs', fontsize=10); fig.tight_layout(); return fig
 
 # %% ../nbs/09_dual.ipynb #e010642a
 def seeded_branch(cfg: Config, seed: int) -> Branch:
@@ -66,11 +61,12 @@ def seeded_branch(cfg: Config, seed: int) -> Branch:
         torch.manual_seed(seed)
         return Branch(cfg)
 
+# %% ../nbs/09_dual.ipynb #5315fb49
 def branch_from_pretrained(denet_state_dict: dict, cfg: Config, seed: int = 1) -> Branch:
     "A branch whose DEnet is the pre-trained one with its last two layers re-drawn from `seed`."
-    br = seeded_branch(cfg, seed)                          # Confnet (and DEnet) initialised from `seed`
-    br.denet.load_state_dict(denet_state_dict)             # pre-trained DEnet ...
-    br.denet.reset_last_layers(seed)                       # ... with re-initialised last two layers
+    br = seeded_branch(cfg, seed)                    # Confnet (and DEnet) initialised from `seed`
+    br.denet.load_state_dict(denet_state_dict)       # pre-trained DEnet ...
+    br.denet.reset_last_layers(seed)                 # ... with re-initialised last two layers
     return br
 
 # %% ../nbs/09_dual.ipynb #25e5fe6d
@@ -85,7 +81,8 @@ class DualBranch(nn.Module):
         self.a, self.b = seeded_branch(cfg, seeds[0]), seeded_branch(cfg, seeds[1])
 
     @classmethod
-    def from_pretrained(cls, denet_state_dict: dict, cfg: Config, seeds: tuple[int, int] = (1, 2)) -> 'DualBranch':
+    def from_pretrained(cls, denet_state_dict: dict, cfg: Config,
+                        seeds: tuple[int, int] = (1, 2)) -> 'DualBranch':
         "Both DEnets from one pre-trained state dict, last two layers re-drawn from two seeds."
         m = cls(cfg, seeds)
         m.a = branch_from_pretrained(denet_state_dict, cfg, m.seeds[0])
@@ -118,7 +115,7 @@ def predict_pair(branches, left, right) -> dict:
     for br in branches:
         was = br.training
         br.eval()
-        try: h = br(lp, rp)[-1]                                        # eval mode: the last head only
+        try: h = br(lp, rp)[-1]                                  # eval mode: the last head only
         finally: br.train(was)
         out.append((unpad(h['D'], pads), unpad(h['K'], pads)))         # [B, H, W] each
     D = torch.stack([d for d, _ in out])                               # [n_branch, B, H, W]
@@ -126,7 +123,9 @@ def predict_pair(branches, left, right) -> dict:
     kbar = K.flatten(2).mean(2)                                        # [n_branch, B]
     pick = kbar.argmax(0)                                              # first maximum: ties go to A
     idx = pick.view(1, -1, 1, 1).expand(1, *D.shape[1:])
-    r = {'disp': D.gather(0, idx)[0], 'conf': K.gather(0, idx)[0], 'branch': pick.long(), 'mean_conf': kbar}
-    for name, i in zip('ab', range(len(branches))): r[f'disp_{name}'], r[f'conf_{name}'] = D[i], K[i]
+    r = {'disp': D.gather(0, idx)[0], 'conf': K.gather(0, idx)[0], 'branch': pick.long(),
+         'mean_conf': kbar}
+    for name, i in zip('ab', range(len(branches))):
+        r[f'disp_{name}'], r[f'conf_{name}'] = D[i], K[i]
     if squeeze: r = {k: (v[0] if k not in ('mean_conf',) else v[:, 0]) for k, v in r.items()}
     return r

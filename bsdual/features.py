@@ -20,12 +20,14 @@ class ConvBN(nn.Sequential):
         if relu is None: relu = len(self) > 2                # the layer's own ReLU, if it has one
         return F.relu(y) if relu else y
 
+# %% ../nbs/03_features.ipynb #bf6c22c9
 class Conv1x1(nn.Conv2d):
     "A strided 1x1 convolution as the 1x1 convolution of every `stride`-th pixel (the same sums)."
     def forward(self, x):                                    # [B, cin, H, W]
         sh, sw = self.stride
         return F.conv2d(x[:, :, ::sh, ::sw], self.weight, self.bias)   # [B, cout, H/sh, W/sw]
 
+# %% ../nbs/03_features.ipynb #e85a3586
 def conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1, relu: bool = True) -> ConvBN:
     "A 2D convolution + BN (+ ReLU), padding k//2 (Table I default)."
     conv = Conv1x1 if k == 1 and stride > 1 else nn.Conv2d  # the strided 1x1 shortcut: appendix 90

@@ -18,32 +18,42 @@ def smooth_l1(x):
     "Elementwise smooth L1 of Eq. 5: 0.5 x^2 if |x| < 1, else |x| - 0.5."
     return F.smooth_l1_loss(x, torch.zeros_like(x), reduction='none', beta=1.0)
 
+# %% ../nbs/08_losses.ipynb #233de639
 def masked_mean(x, keep=None):
-    "Mean of x [B, H, W] over the pixels where `keep` is True (all if None); 0, with graph, if none."
+    ("Mean of x [B, H, W] over the pixels where `keep` is True (all if None); 0, with graph, if "
+     "none.")
     if keep is None: return x.mean()
-    if keep.shape != x.shape: raise ValueError(f'masked_mean: keep mask has shape {tuple(keep.shape)}, values have {tuple(x.shape)}')
+    if keep.shape != x.shape:
+        raise ValueError(f'masked_mean: keep mask has shape {tuple(keep.shape)}, '
+                         f'values have {tuple(x.shape)}')
     return torch.where(keep, x, torch.zeros_like(x)).sum() / keep.sum().clamp(min=1)
 
+# %% ../nbs/08_losses.ipynb #b175c65c
 def log_prob(C):
     "log P = log_softmax(-C) over the disparity axis (Eq. 3, computed stably); C [B, S, H, W]."
     return torch.log_softmax(-C.float(), dim=1)
 
-# %% ../nbs/08_losses.ipynb #233de639
+# %% ../nbs/08_losses.ipynb #817ef6f1
 def _shape(name, x, ref_name, ref):
     "Raise a ValueError unless tensor `x` has the shape of `ref`."
     if not torch.is_tensor(x): raise ValueError(f'{name} must be a tensor, got {type(x).__name__}')
-    if x.shape != ref.shape: raise ValueError(f'{name} has shape {tuple(x.shape)}, {ref_name} has {tuple(ref.shape)}; they must match')
+    if x.shape != ref.shape:
+        raise ValueError(f'{name} has shape {tuple(x.shape)}, {ref_name} has {tuple(ref.shape)}; '
+                         f'they must match')
 
 def keep_mask(valid=None, mask=None, like=None):
-    "Pixels that count: `valid` (True = counts) and not `mask` (True = masked out); None if both are None."
+    ("Pixels that count: `valid` (True = counts) and not `mask` (True = masked out); None if both "
+     "are None.")
     keep = None if valid is None else valid.bool()
     if mask is not None:
         if like is not None: _shape('mask', mask, 'the prediction', like)
         keep = ~mask.bool() if keep is None else keep & ~mask.bool()
     return keep
 
+# %% ../nbs/08_losses.ipynb #09885b0e
 def gt_valid(Dgt, S: int, valid=None, mask=None):
-    "The valid-GT pixels, 0 < Dgt < S (and `valid`, if given), minus the masked-out ones; bool [B, H, W]."
+    ("The valid-GT pixels, 0 < Dgt < S (and `valid`, if given), minus the masked-out ones; "
+     "bool [B, H, W].")
     v = (Dgt > 0) & (Dgt < S)
     if valid is not None: _shape('valid', valid, 'Dgt', Dgt); v = v & valid.bool()
     return keep_mask(v, mask, Dgt)
@@ -53,13 +63,15 @@ def _clean_gt(Dgt, keep):
     Dgt = Dgt.float()
     return Dgt if keep is None else torch.where(keep, Dgt, torch.zeros_like(Dgt))
 
-# %% ../nbs/08_losses.ipynb #b175c65c
+# %% ../nbs/08_losses.ipynb #77b3161f
 def conf_label(D, Dgt, threshold: float = 3.0):
     "GT confidence K_hat of Eq. 11: 1 where |D - Dgt| < threshold (from D detached), else 0."
     return ((D.detach().float() - Dgt.float()).abs() < threshold).float()
 
+# %% ../nbs/08_losses.ipynb #ed317a31
 def conf_loss(K, D, Dgt, valid, mask=None, threshold: float = 3.0):
-    "L_conf (Eq. 12): BCE of K [B, H, W] against the label |D - Dgt| < threshold, mean over valid pixels."
+    ("L_conf (Eq. 12): BCE of K [B, H, W] against the label |D - Dgt| < threshold, mean over "
+     "valid pixels.")
     _shape('K', K, 'D', D); _shape('Dgt', Dgt, 'D', D)
     keep = keep_mask(valid, mask, D)
     label = conf_label(D, _clean_gt(Dgt, keep), threshold)
@@ -74,6 +86,7 @@ def value_alpha(Dgt, keep=None):
     mx = Dgt.flatten(1).amax(1).clamp(min=1e-6).view(-1, *[1] * (Dgt.dim() - 1))   # [B, 1, 1]
     return Dgt / mx
 
+# %% ../nbs/08_losses.ipynb #58e40ed3
 def value_loss(D, Dgt, valid, mask=None, alpha: bool = True):
     "L_value (Eq. 13): smooth L1 of D - Dgt weighted by alpha (if `alpha`), mean over valid pixels."
     _shape('Dgt', Dgt, 'D', D)
@@ -85,9 +98,11 @@ def value_loss(D, Dgt, valid, mask=None, alpha: bool = True):
 
 # %% ../nbs/08_losses.ipynb #647b276b
 def cross_entropy(logP, target):
-    "Per-pixel cross-entropy -sum_s target * logP over the disparity axis: [B, S, H, W] -> [B, H, W]."
+    ("Per-pixel cross-entropy -sum_s target * logP over the disparity axis: [B, S, H, W] -> "
+     "[B, H, W].")
     return -(target * logP).sum(1)
 
+# %% ../nbs/08_losses.ipynb #1a026e00
 def _ce_to_target(logP, log_t, keep, stats=None, weight=None):
     "Mean CE of logP against exp(log_t) over `keep`, times `weight`; adds its entropy to stats."
     t = log_t.exp()                                                          # [B, S, H, W]
@@ -99,7 +114,9 @@ def _ce_to_target(logP, log_t, keep, stats=None, weight=None):
 
 def dist_loss(logP, Dgt, K, valid, mask=None, stats=None):
     "L_dist: CE of logP [B, S, H, W] against UG(Dgt, K) (gradient into K), mean over valid pixels."
-    if not torch.is_tensor(logP) or logP.dim() != 4: raise ValueError(f'dist_loss: logP must be [B, S, H, W], got {tuple(getattr(logP, "shape", ()))}')
+    if not torch.is_tensor(logP) or logP.dim() != 4:
+        raise ValueError(f'dist_loss: logP must be [B, S, H, W], '
+                         f'got {tuple(getattr(logP, "shape", ()))}')
     _shape('Dgt', Dgt, 'logP without its S axis', logP[:, 0]); _shape('K', K, 'Dgt', Dgt)
     keep = keep_mask(valid, mask, Dgt)
     log_t = log_unimodal(_clean_gt(Dgt, keep), K.float(), logP.shape[1])     # [B, S, H, W]
@@ -112,12 +129,14 @@ def full_loss(heads, target, cfg, mask=None):
     S = heads[-1]['C'].shape[1] if heads else cfg.max_disp
     keep = gt_valid(Dgt, S, valid, mask)
     value = conf = dist = _zero(heads)
-    H_dist = 0.0                                                  # weighted entropy of the UG targets
+    H_dist = 0.0                                           # weighted entropy of the UG targets
     for i, wv, wc, wd in head_weights(heads, cfg):
         h = heads[i]
         value = value + wv * value_loss(h['D'], Dgt, keep, alpha=cfg.value_alpha)
         if wc is None: continue                                   # the pre-U-Net head has no K
-        if 'K' not in h: raise ValueError(f"full_loss: heads[{i}] has no 'K' (pass the heads of a bsdual.confnet.Branch, not of a bare DEnet)")
+        if 'K' not in h:
+            raise ValueError(f"full_loss: heads[{i}] has no 'K' (pass the heads of a "
+                             f"bsdual.confnet.Branch, not of a bare DEnet)")
         conf = conf + wc * conf_loss(h['K'], h['D'], Dgt, keep, threshold=cfg.conf_threshold)
         if cfg.dist_loss:
             st = {}
@@ -131,22 +150,33 @@ def full_loss(heads, target, cfg, mask=None):
 def _target(target):
     "(Dgt, valid or None) from a batch dict, a (disp, valid) pair or a disparity tensor."
     if isinstance(target, dict):
-        if 'disp' not in target: raise ValueError(f"full_loss: the batch has no 'disp' (keys: {sorted(target)}); L_full needs labelled data")
+        if 'disp' not in target:
+            raise ValueError(f"full_loss: the batch has no 'disp' (keys: {sorted(target)}); "
+                             f"L_full needs labelled data")
         return target['disp'], target.get('valid')
     if isinstance(target, (tuple, list)):
-        if len(target) != 2: raise ValueError(f'full_loss: target pair must be (disp, valid), got {len(target)} items')
+        if len(target) != 2:
+            raise ValueError(f'full_loss: target pair must be (disp, valid), '
+                             f'got {len(target)} items')
         return tuple(target)
     if torch.is_tensor(target): return target, None
-    raise ValueError(f'full_loss: target must be a batch dict, a (disp, valid) pair or a tensor, got {type(target).__name__}')
+    raise ValueError(f'full_loss: target must be a batch dict, a (disp, valid) pair or a tensor, '
+                     f'got {type(target).__name__}')
 
+# %% ../nbs/08_losses.ipynb #917232fd
 def head_weights(heads, cfg):
-    "[(head index, value weight, conf weight, dist weight)] for deep supervision; conf/dist None on the pre-U-Net head."
+    ("[(head index, value weight, conf weight, dist weight)] for deep supervision; conf/dist None "
+     "on the pre-U-Net head.")
     n = len(heads)
     if n == 0: raise ValueError('full_loss: heads is empty')
     if not cfg.deep_supervision or n == 1: return [(n - 1, 1.0, 1.0, 1.0)]
     if n != len(cfg.value_weights):
-        raise ValueError(f'full_loss: got {n} heads but cfg.value_weights has {len(cfg.value_weights)} (n_unets + 1); pass the train-mode heads or set deep_supervision=False')
-    return [(0, cfg.value_weights[0], None, None)] + [(i, cfg.value_weights[i], cfg.conf_weights[i - 1], cfg.dist_weights[i - 1]) for i in range(1, n)]
+        raise ValueError(f'full_loss: got {n} heads but cfg.value_weights has '
+                         f'{len(cfg.value_weights)} (n_unets + 1); pass the train-mode heads or '
+                         f'set deep_supervision=False')
+    return [(0, cfg.value_weights[0], None, None)] + [
+        (i, cfg.value_weights[i], cfg.conf_weights[i - 1], cfg.dist_weights[i - 1])
+        for i in range(1, n)]
 
 def _zero(heads):
     "A constant 0 on the heads' device (the start of a sum of loss terms; attached to no graph)."
@@ -156,7 +186,8 @@ def _zero(heads):
 def teacher_mask(K_t, omega: float = 0.0):
     "M_t = [K_t >= Omega] as a float weight, teacher detached; None when Omega = 0 (off)."
     if not omega: return None
-    if K_t is None: raise ValueError(f"pseudo_threshold = {omega}: needs the teacher's K (a Confnet)")
+    if K_t is None:
+        raise ValueError(f"pseudo_threshold = {omega}: needs the teacher's K (a Confnet)")
     return (K_t.detach() >= omega).float()
 
 # %% ../nbs/08_losses.ipynb #59f41370
@@ -169,10 +200,13 @@ def _aps_term(D_t, D_s, K_t, keep, adaptive, M_t=None):
 
 def aps_loss(D_a, D_b, K_a, K_b, mask=None, adaptive: bool = True, bidirectional: bool = True,
              omega: float = 0.0):
-    "L_APS (Eq. 6): A->B K_a·smoothL1(D_b - D_a) + B->A mirror; teachers detached; mean over unmasked pixels."
+    ("L_APS (Eq. 6): A->B K_a·smoothL1(D_b - D_a) + B->A mirror; teachers detached; mean over "
+     "unmasked pixels.")
     _shape('D_b', D_b, 'D_a', D_a)
     if adaptive:
-        if K_a is None or (bidirectional and K_b is None): raise ValueError('aps_loss: adaptive APS needs K_a and K_b (or adaptive=False for SPS)')
+        if K_a is None or (bidirectional and K_b is None):
+            raise ValueError('aps_loss: adaptive APS needs K_a and K_b '
+                             '(or adaptive=False for SPS)')
         _shape('K_a', K_a, 'D_a', D_a)
         if bidirectional: _shape('K_b', K_b, 'D_a', D_a)
     keep = keep_mask(None, mask, D_a)
@@ -188,38 +222,50 @@ def _acs_term(logP_s, D_t, K_s, keep, adaptive, stats=None, M_t=None):
     log_t = log_unimodal(D_t.detach().float(), K, logP_s.shape[1], static=not adaptive)  # [B,S,H,W]
     return _ce_to_target(logP_s, log_t, keep, stats, weight=M_t)
 
-def acs_loss(logP_a, logP_b, D_a, D_b, K_a, K_b, mask=None, adaptive: bool = True, bidirectional: bool = True,
-             stats=None, omega: float = 0.0):
-    "L_ACS (Eq. 9): A->B CE(logP_b, UG(D_a, K_b)) + B->A mirror; D and K detached; mean over unmasked pixels."
+def acs_loss(logP_a, logP_b, D_a, D_b, K_a, K_b, mask=None, adaptive: bool = True,
+             bidirectional: bool = True, stats=None, omega: float = 0.0):
+    ("L_ACS (Eq. 9): A->B CE(logP_b, UG(D_a, K_b)) + B->A mirror; D and K detached; mean over "
+     "unmasked pixels.")
     for n, x in (('logP_a', logP_a), ('logP_b', logP_b)):
-        if not torch.is_tensor(x) or x.dim() != 4: raise ValueError(f'acs_loss: {n} must be [B, S, H, W], got {tuple(getattr(x, "shape", ()))}')
-    _shape('logP_b', logP_b, 'logP_a', logP_a); _shape('D_a', D_a, 'logP_a without its S axis', logP_a[:, 0]); _shape('D_b', D_b, 'D_a', D_a)
+        if not torch.is_tensor(x) or x.dim() != 4:
+            raise ValueError(f'acs_loss: {n} must be [B, S, H, W], '
+                             f'got {tuple(getattr(x, "shape", ()))}')
+    _shape('logP_b', logP_b, 'logP_a', logP_a)
+    _shape('D_a', D_a, 'logP_a without its S axis', logP_a[:, 0]); _shape('D_b', D_b, 'D_a', D_a)
     if adaptive:
-        if K_b is None or (bidirectional and K_a is None): raise ValueError('acs_loss: adaptive ACS needs K_a and K_b (or adaptive=False for SCS)')
+        if K_b is None or (bidirectional and K_a is None):
+            raise ValueError('acs_loss: adaptive ACS needs K_a and K_b '
+                             '(or adaptive=False for SCS)')
         _shape('K_b', K_b, 'D_a', D_a)
         if bidirectional: _shape('K_a', K_a, 'D_a', D_a)
     keep = keep_mask(None, mask, D_a)
     M_a, M_b = teacher_mask(K_a, omega), teacher_mask(K_b, omega) if bidirectional else None
-    loss = _acs_term(logP_b, D_a, K_b, keep, adaptive, stats, M_a)                       # A -> B
-    if bidirectional: loss = loss + _acs_term(logP_a, D_b, K_a, keep, adaptive, stats, M_b)  # B -> A
+    loss = _acs_term(logP_b, D_a, K_b, keep, adaptive, stats, M_a)                   # A -> B
+    if bidirectional:
+        loss = loss + _acs_term(logP_a, D_b, K_a, keep, adaptive, stats, M_b)        # B -> A
     return loss
 
 # %% ../nbs/08_losses.ipynb #7c3b7fd7
 def self_loss(heads_a, heads_b, cfg, mask=None):
-    "L_self = L_APS + L_ACS (Eq. 10) on the two branches' final heads -> (total, dict of float terms)."
-    if not heads_a or not heads_b: raise ValueError('self_loss: heads_a and heads_b must be non-empty lists of head dicts')
+    ("L_self = L_APS + L_ACS (Eq. 10) on the two branches' final heads -> (total, dict of float "
+     "terms).")
+    if not heads_a or not heads_b:
+        raise ValueError('self_loss: heads_a and heads_b must be non-empty lists of head dicts')
     a, b = heads_a[-1], heads_b[-1]
     w = cfg.pseudo_threshold                                          # Omega (0: off)
     for n, h in (('heads_a', a), ('heads_b', b)):
         if (cfg.adaptive_aps and cfg.aps or cfg.adaptive_acs and cfg.acs or w) and 'K' not in h:
-            raise ValueError(f"self_loss: {n}[-1] has no 'K' (pass the heads of a bsdual.confnet.Branch)")
+            raise ValueError(f"self_loss: {n}[-1] has no 'K' "
+                             f"(pass the heads of a bsdual.confnet.Branch)")
     aps = acs = _zero(heads_a)
     st = {'entropy': 0.0}                                               # of the ACS targets
-    if cfg.aps: aps = aps_loss(a['D'], b['D'], a.get('K'), b.get('K'), mask, cfg.adaptive_aps, cfg.bidirectional,
+    if cfg.aps: aps = aps_loss(a['D'], b['D'], a.get('K'), b.get('K'), mask, cfg.adaptive_aps,
+                               cfg.bidirectional, omega=w)
+    if cfg.acs: acs = acs_loss(log_prob(a['C']), log_prob(b['C']), a['D'], b['D'], a.get('K'),
+                               b.get('K'), mask, cfg.adaptive_acs, cfg.bidirectional, stats=st,
                                omega=w)
-    if cfg.acs: acs = acs_loss(log_prob(a['C']), log_prob(b['C']), a['D'], b['D'], a.get('K'), b.get('K'), mask,
-                               cfg.adaptive_acs, cfg.bidirectional, stats=st, omega=w)
     total = aps + acs
-    if not total.requires_grad: total = total.detach().requires_grad_()   # both terms off: a 0 leaf, backward() is a no-op
+    # both terms off: a 0 leaf, backward() is a no-op
+    if not total.requires_grad: total = total.detach().requires_grad_()
     return total, {'aps': aps.item(), 'acs': acs.item(), 'acs_kl': acs.item() - st['entropy'],
                    'self': total.item()}

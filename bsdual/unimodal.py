@@ -15,23 +15,34 @@ def rho(K, static: bool = False):
     if static or K is None: return 1.0
     return 1.0 / (2.0 - K)
 
+# %% ../nbs/07_unimodal.ipynb #dd676fef
 def _check_ug(D, K, S, static):
     "Validate the arguments of `unimodal`."
-    if not torch.is_tensor(D) or D.dim() < 1: raise ValueError(f'unimodal: D must be a tensor [B, H, W] (or [B, ...]), got {type(D).__name__} {getattr(D, "shape", "")}')
-    if not isinstance(S, int) or isinstance(S, bool) or S < 1: raise ValueError(f'unimodal: S must be a positive int, got {S!r}')
-    if K is None and not static: raise ValueError('unimodal: K is None but static=False (pass K, or static=True for rho = 1)')
-    if torch.is_tensor(K) and K.dim() > 0 and K.shape != D.shape: raise ValueError(f'unimodal: K has shape {tuple(K.shape)}, D has {tuple(D.shape)}; they must match')
+    if not torch.is_tensor(D) or D.dim() < 1:
+        raise ValueError(f'unimodal: D must be a tensor [B, H, W] (or [B, ...]), got '
+                         f'{type(D).__name__} {getattr(D, "shape", "")}')
+    if not isinstance(S, int) or isinstance(S, bool) or S < 1:
+        raise ValueError(f'unimodal: S must be a positive int, got {S!r}')
+    if K is None and not static:
+        raise ValueError('unimodal: K is None but static=False '
+                         '(pass K, or static=True for rho = 1)')
+    if torch.is_tensor(K) and K.dim() > 0 and K.shape != D.shape:
+        raise ValueError(f'unimodal: K has shape {tuple(K.shape)}, D has {tuple(D.shape)}; '
+                         f'they must match')
 
 def log_unimodal(D, K, S: int, static: bool = False):
     "log UG(D, K): log-softmax over s of -|s - D| * rho; D, K [B, H, W] -> [B, S, H, W]."
     _check_ug(D, K, S, static)
-    s = torch.arange(S, device=D.device, dtype=D.dtype).view(1, S, *[1] * (D.dim() - 1))  # [1, S, 1, 1]
+    s = torch.arange(S, device=D.device, dtype=D.dtype).view(1, S, *[1] * (D.dim() - 1))
+    # s: [1, S, 1, 1]
     r = rho(K, static)
-    if torch.is_tensor(r) and r.dim() > 0: r = r.unsqueeze(1)                               # [B, 1, H, W]
-    return torch.log_softmax(-(s - D.unsqueeze(1)).abs() * r, dim=1)                         # [B, S, H, W]
+    if torch.is_tensor(r) and r.dim() > 0: r = r.unsqueeze(1)                     # [B, 1, H, W]
+    return torch.log_softmax(-(s - D.unsqueeze(1)).abs() * r, dim=1)               # [B, S, H, W]
 
+# %% ../nbs/07_unimodal.ipynb #89ee3ad5
 def unimodal(D, K, S: int, static: bool = False):
-    "The UG operator of Eqs. 7-8: D, K [B, H, W] -> target distribution [B, S, H, W] (sums to 1 over s)."
+    ("The UG operator of Eqs. 7-8: D, K [B, H, W] -> target distribution [B, S, H, W] (sums to 1 "
+     "over s).")
     return log_unimodal(D, K, S, static).exp()
 
 # %% ../nbs/07_unimodal.ipynb #ada10379
@@ -53,6 +64,7 @@ def unimodal_explorer(S: int = 48):
     import ipywidgets as w, matplotlib.pyplot as plt
     def show(D=S / 3, K=0.8, static=False):
         plot_unimodal(D, K, S, static); plt.show()
-    return w.interactive(show, D=w.FloatSlider(value=S / 3, min=0, max=S - 1, step=0.1, description='D'),
+    return w.interactive(show,
+                         D=w.FloatSlider(value=S / 3, min=0, max=S - 1, step=0.1, description='D'),
                          K=w.FloatSlider(value=0.8, min=0, max=1, step=0.01, description='K'),
                          static=w.Checkbox(value=False, description='static (SCS)'))

@@ -9,10 +9,10 @@
 2. Process. nbdev's per-notebook docs step (what `nbdev.serve.proc_nbs` runs: `nbdev.serve_drv.main`
    with `FilterDefaults`) into `_docs_exec/_proc/`: `#| hide`, `#| export` cells go, show_doc comes.
 3. Stage (the glue below). Each processed notebook becomes a myst-nb page in `_docs_exec/_site/`:
-   Quarto directives -> myst-nb tags, `output: asis` markdown -> markdown, nbdev's symbol links ->
-   Sphinx cross-references into one API page per module (autodoc), figure captions, a link to the
-   notebook source; `index.ipynb` is the home page with the course toctree (file-name order, `9N_*`
-   notebooks as appendices).
+   Quarto directives -> myst-nb tags (the code of `#| exports` cells shown, not folded), `output:
+   asis` markdown -> markdown, nbdev's symbol links -> Sphinx cross-references into one API page
+   per module (autodoc), figure captions, a link to the notebook source; `index.ipynb` is the home
+   page with the course toctree (file-name order, `9N_*` notebooks as appendices).
 4. Render. `sphinx-build` with `docs/conf.py` (myst-nb, sphinx-book-theme, offline MathJax).
 
 With `--quarto` steps 1-2 are the same, then nbdev's `nbdev_docs` renders with Quarto
@@ -267,7 +267,10 @@ def _stage_nb(nb, page, docs, anchors, src_rel, classes=frozenset()):
             if off('echo') or not lines: continue
             outs = []
         tags = ['remove-input'] * off('echo') + ['remove-output'] * off('output')
-        tags += ['hide-input'] * (d.get('code-fold', 'false').lower() not in ('false', 'no'))
+        # `code-fold: show` is nbdev's mark on `#| exports` cells (Quarto: a fold that starts open);
+        # myst-nb's only fold, `hide-input`, starts closed, so such code is shown, unfolded
+        fold = d.get('code-fold', 'false').lower()
+        tags += ['hide-input'] * (fold not in ('false', 'no', 'show'))
         meta = {'tags': tags}
         if any(k.startswith('image/') for o in outs for k in o.get('data', {})):
             cap, alt = _caption(last_md, d.get('fig-cap', ''))
