@@ -20,30 +20,35 @@ def to_uint8(img, bgr: bool = False) -> np.ndarray:
     if a.ndim == 3 and a.shape[2] == 1: a = a[..., 0]
     if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] != 3):
         raise ValueError(f'expected an image [3,H,W] (tensor), HxWx3 or HxW, got shape {a.shape}')
-    if a.dtype != np.uint8: a = (np.clip(a.astype(np.float32), 0, 1) * 255 + 0.5).astype(np.uint8)
+    if a.dtype != np.uint8:
+        a = (np.clip(a.astype(np.float32), 0, 1) * 255 + 0.5).astype(np.uint8)
     if bgr and a.ndim == 3: a = a[..., ::-1]
     return np.ascontiguousarray(a)
 
+# %% ../nbs/12_baselines.ipynb #4b26c84c
 def to_grey(img, bgr: bool = False) -> np.ndarray:
     "Any accepted image as uint8 grey HxW."
     a = to_uint8(img, bgr)
     return a if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_RGB2GRAY)
 
+# %% ../nbs/12_baselines.ipynb #d72b9d23
 def _pair(left, right, bgr=False):
     "Both images as uint8 RGB/grey, checked to be the same size."
     l, r = to_uint8(left, bgr), to_uint8(right, bgr)
-    if l.shape[:2] != r.shape[:2]: raise ValueError(f'left and right images differ in size: {l.shape[:2]} vs {r.shape[:2]}')
+    if l.shape[:2] != r.shape[:2]:
+        raise ValueError(f'left and right images differ in size: {l.shape[:2]} vs {r.shape[:2]}')
     return l, r
 
 # %% ../nbs/12_baselines.ipynb #b3a3baba
-def sgm(left, right, max_disp: int = 192, P1: int = 7, P2: int = 100, block_size: int = 1, bgr: bool = False) -> np.ndarray:
+def sgm(left, right, max_disp: int = 192, P1: int = 7, P2: int = 100, block_size: int = 1,
+        bgr: bool = False) -> np.ndarray:
     "SGM (8 paths, P1=7, P2=100, pixel-wise cost, grey): float32 disparity [H,W], NaN holes."
     l, r = _pair(left, right, bgr)
     l = l if l.ndim == 2 else cv2.cvtColor(l, cv2.COLOR_RGB2GRAY)
     r = r if r.ndim == 2 else cv2.cvtColor(r, cv2.COLOR_RGB2GRAY)
     nd = max(16, -(-int(max_disp) // 16) * 16)
-    m = cv2.StereoSGBM_create(minDisparity=0, numDisparities=nd, blockSize=block_size, P1=P1, P2=P2,
-                              mode=cv2.STEREO_SGBM_MODE_HH)
+    m = cv2.StereoSGBM_create(minDisparity=0, numDisparities=nd, blockSize=block_size, P1=P1,
+                              P2=P2, mode=cv2.STEREO_SGBM_MODE_HH)
     raw = m.compute(l, r)                                           # int16 [H, W], disparity * 16
     d = raw.astype(np.float32) / 16.0
     d[raw < 0] = np.nan                                             # (minDisparity - 1) * 16 = -16
@@ -51,9 +56,11 @@ def sgm(left, right, max_disp: int = 192, P1: int = 7, P2: int = 100, block_size
 
 # %% ../nbs/12_baselines.ipynb #6066bf5f
 def stereo_ucl(left, right, bgr: bool = False) -> np.ndarray:
-    "Stereo-UCL (quasi-dense stereo, OpenCV-contrib, default parameters): float32 disparity [H,W], NaN holes."
+    ("Stereo-UCL (quasi-dense stereo, OpenCV-contrib, default parameters): float32 disparity "
+     "[H,W], NaN holes.")
     if not hasattr(cv2, 'stereo'):
-        raise ImportError('stereo_ucl needs OpenCV-contrib (pip install opencv-contrib-python-headless)')
+        raise ImportError('stereo_ucl needs OpenCV-contrib '
+                          '(pip install opencv-contrib-python-headless)')
     l, r = _pair(left, right, bgr)
     l = cv2.cvtColor(l, cv2.COLOR_GRAY2BGR if l.ndim == 2 else cv2.COLOR_RGB2BGR)
     r = cv2.cvtColor(r, cv2.COLOR_GRAY2BGR if r.ndim == 2 else cv2.COLOR_RGB2BGR)
@@ -63,7 +70,8 @@ def stereo_ucl(left, right, bgr: bool = False) -> np.ndarray:
     d = np.full((h, w), np.nan, np.float32)
     m = q.getDenseMatches()
     if len(m):
-        pts = np.array([(a.p0[0], a.p0[1], a.p1[0]) for a in m], np.float32)   # [N, 3]: x0, y0, x1
+        # [N, 3]: x0, y0, x1
+        pts = np.array([(a.p0[0], a.p0[1], a.p1[0]) for a in m], np.float32)
         x, y = pts[:, 0].astype(int), pts[:, 1].astype(int)
         ok = (x >= 0) & (x < w) & (y >= 0) & (y < h)
         d[y[ok], x[ok]] = pts[ok, 0] - pts[ok, 2]
@@ -73,7 +81,8 @@ def stereo_ucl(left, right, bgr: bool = False) -> np.ndarray:
 BASELINES = ('sgm', 'stereo-ucl')
 
 def baseline(name: str, max_disp: int = 192, bgr: bool = False):
-    "The baseline `name` ('sgm' or 'stereo-ucl') as a function (left, right) -> float32 [H,W] with NaN holes."
+    ("The baseline `name` ('sgm' or 'stereo-ucl') as a function (left, right) -> float32 [H,W] "
+     "with NaN holes.")
     if name == 'sgm': return lambda l, r: sgm(l, r, max_disp=max_disp, bgr=bgr)
     if name in ('stereo-ucl', 'stereo_ucl', 'ucl'): return lambda l, r: stereo_ucl(l, r, bgr=bgr)
     raise ValueError(f'unknown baseline {name!r} (choose from {", ".join(BASELINES)})')

@@ -10,36 +10,42 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
 from .renderer import _SS, _compose_layers, _plane, _shape, _colourful, endoscopic_layers
-from .renderer import _field, _grain, _invert, _lerp, _limit_slope, _layer, _blobs  # importable here as before
+# importable here as before
+from .renderer import _field, _grain, _invert, _lerp, _limit_slope, _layer, _blobs
 
 # %% auto #0
 __all__ = ['DataError', 'stereo_Q', 'warp_right_to_left', 'SyntheticStereo', 'FlyingShapes', 'reflective_mask', 'sanitize_disp',
            'check_sample', 'hflip_stereo', 'Augment', 'item_seed', 'AugmentedDataset', 'pad_to_multiple', 'unpad',
            'collate']
 
-# %% ../nbs/01_data.ipynb #2742c09d
+# %% ../nbs/01_data.ipynb #102701b7
 class DataError(ValueError):
     "Bad input to `bsdual.data`: the message names the argument and the problem."
 
+# %% ../nbs/01_data.ipynb #2742c09d
 def stereo_Q(f: float, baseline: float, cx: float, cy: float, doffs: float = 0.0) -> torch.Tensor:
-    "Reprojection matrix Q (float64 [4,4]): [X, Y, Z, W] = Q [x, y, d, 1], depth = f·baseline/(d + doffs)."
+    ("Reprojection matrix Q (float64 [4,4]): [X, Y, Z, W] = Q [x, y, d, 1], "
+     "depth = f·baseline/(d + doffs).")
     return torch.tensor([[1, 0, 0, -cx], [0, 1, 0, -cy], [0, 0, 0, f],
                          [0, 0, 1 / baseline, doffs / baseline]], dtype=torch.float64)
 
 # %% ../nbs/01_data.ipynb #4a35b44c
 def warp_right_to_left(right: torch.Tensor, disp: torch.Tensor):
-    "Right image [B,C,H,W] (or [C,H,W]) sampled at x - disp (disp [B,H,W] or [H,W]) -> (warped, inside)."
+    ("Right image [B,C,H,W] (or [C,H,W]) sampled at x - disp (disp [B,H,W] or [H,W]) -> "
+     "(warped, inside).")
     single = right.dim() == 3
     if single: right, disp = right[None], disp[None]
     if right.dim() != 4 or disp.dim() != 3 or disp.shape != (right.shape[0], *right.shape[-2:]):
-        raise DataError(f'warp_right_to_left: right {tuple(right.shape)} and disp {tuple(disp.shape)} do not match '
+        raise DataError(f'warp_right_to_left: right {tuple(right.shape)} and disp '
+                        f'{tuple(disp.shape)} do not match '
                         '(expected [B,C,H,W] with [B,H,W], or [C,H,W] with [H,W])')
     B, C, H, W = right.shape
     disp = disp.to(right.dtype if right.is_floating_point() else torch.float32)
-    xs = torch.arange(W, device=disp.device, dtype=disp.dtype).view(1, 1, W) - disp           # [B, H, W]
+    xs = torch.arange(W, device=disp.device, dtype=disp.dtype).view(1, 1, W) - disp   # [B, H, W]
     ys = torch.arange(H, device=disp.device, dtype=disp.dtype).view(1, H, 1).expand_as(xs)
-    grid = torch.stack([2 * xs / max(W - 1, 1) - 1, 2 * ys / max(H - 1, 1) - 1], -1)          # [B, H, W, 2]
-    warped = F.grid_sample(right.to(disp.dtype), grid, mode='bilinear', padding_mode='zeros', align_corners=True)
+    grid = torch.stack([2 * xs / max(W - 1, 1) - 1, 2 * ys / max(H - 1, 1) - 1], -1)  # [B,H,W,2]
+    warped = F.grid_sample(right.to(disp.dtype), grid, mode='bilinear', padding_mode='zeros',
+                           align_corners=True)
     inside = (xs >= 0) & (xs <= W - 1)
     return (warped[0], inside[0]) if single else (warped, inside)
 
@@ -49,23 +55,36 @@ _GT_KEYS = ('disp', 'valid', 'disp_right', 'valid_right')
 def _check_dims(what, n, height, width, max_disp, seed):
     "One clear DataError for a bad size, max_disp or seed of a generator."
     for k, v, lo in (('n', n, 0), ('height', height, 8), ('width', width, 8)):
-        if not isinstance(v, numbers.Integral) or v < lo: raise DataError(f'{what}: {k}={v!r} must be an integer >= {lo}')
-    if not (isinstance(seed, numbers.Integral) and seed >= 0): raise DataError(f'{what}: seed={seed!r} must be an integer >= 0')
+        if not isinstance(v, numbers.Integral) or v < lo:
+            raise DataError(f'{what}: {k}={v!r} must be an integer >= {lo}')
+    if not (isinstance(seed, numbers.Integral) and seed >= 0):
+        raise DataError(f'{what}: seed={seed!r} must be an integer >= 0')
     if not max_disp > 1: raise DataError(f'{what}: max_disp={max_disp!r} must be > 1')
 
+# %% ../nbs/01_data.ipynb #454fbf74
 class SyntheticStereo(Dataset):
     "Procedural stereo-laparoscopy pairs with exact GT, deterministic per (seed, index)."
-    def __init__(self, n: int, height: int, width: int, max_disp: float, seed: int = 0, labelled: bool = True,
-                 instrument: bool | float = 0.5, specular: bool = True, noise: float = 0.01,
-                 baseline: float = 4.5, focal: float | None = None, disp_range=(0.15, 0.8), spec_thresh: float = 0.1):
+    def __init__(self, n: int, height: int, width: int, max_disp: float, seed: int = 0,
+                 labelled: bool = True, instrument: bool | float = 0.5, specular: bool = True,
+                 noise: float = 0.01, baseline: float = 4.5, focal: float | None = None,
+                 disp_range=(0.15, 0.8), spec_thresh: float = 0.1):
         _check_dims('SyntheticStereo', n, height, width, max_disp, seed)
         r0, r1 = disp_range
-        if not 0 < r0 < r1 < 1: raise DataError(f'SyntheticStereo: disp_range={disp_range!r} must satisfy 0 < lo < hi < 1')
-        if not 0 <= noise < 0.5 or baseline <= 0: raise DataError(f'SyntheticStereo: noise={noise!r} must be in [0, 0.5), baseline={baseline!r} > 0')
-        self.n, self.H, self.W, self.S, self.seed, self.labelled = int(n), int(height), int(width), float(max_disp), int(seed), labelled
-        self.p_instrument = float(instrument)                       # True: always, False: never, float: probability
-        if not 0 <= self.p_instrument <= 1: raise DataError(f'SyntheticStereo: instrument={instrument!r} must be a bool or a probability')
-        self.specular, self.noise, self.baseline, self.disp_range, self.spec_thresh = specular, noise, float(baseline), (r0, r1), spec_thresh
+        if not 0 < r0 < r1 < 1:
+            raise DataError(f'SyntheticStereo: disp_range={disp_range!r} must satisfy '
+                            f'0 < lo < hi < 1')
+        if not 0 <= noise < 0.5 or baseline <= 0:
+            raise DataError(f'SyntheticStereo: noise={noise!r} must be in [0, 0.5), '
+                            f'baseline={baseline!r} > 0')
+        self.n, self.H, self.W, self.S, self.seed, self.labelled = (
+            int(n), int(height), int(width), float(max_disp), int(seed), labelled)
+        # True: always, False: never, float: probability
+        self.p_instrument = float(instrument)
+        if not 0 <= self.p_instrument <= 1:
+            raise DataError(f'SyntheticStereo: instrument={instrument!r} must be a bool or a '
+                            f'probability')
+        self.specular, self.noise, self.baseline, self.disp_range, self.spec_thresh = (
+            specular, noise, float(baseline), (r0, r1), spec_thresh)
         self.f = float(focal) if focal else 0.8 * self.W
         self.cx, self.cy = (self.W - 1) / 2, (self.H - 1) / 2
 
@@ -81,10 +100,12 @@ class SyntheticStereo(Dataset):
 
 # %% ../nbs/01_data.ipynb #75c90387
 def _render(self: SyntheticStereo, i: int) -> dict:
-    "Scene i with every field: contract keys + clean_left/right [3,H,W] and spec_left/right [H,W] floats."
-    if not -self.n <= i < self.n: raise IndexError(f'SyntheticStereo: index {i} out of range for {self.n} samples')
+    ("Scene i with every field: contract keys + clean_left/right [3,H,W] and spec_left/right [H,W] "
+     "floats.")
+    if not -self.n <= i < self.n:
+        raise IndexError(f'SyntheticStereo: index {i} out of range for {self.n} samples')
     i = i % self.n
-    rng = np.random.default_rng([self.seed, i])                    # the scene depends on (seed, i) only
+    rng = np.random.default_rng([self.seed, i])             # the scene depends on (seed, i) only
     layers = endoscopic_layers(rng, self.H, self.W, self.S, self.f, self.baseline, self.cx, self.cy,
                                self.disp_range, self.p_instrument, self.specular)
     return _compose(self, rng, layers, i)
@@ -106,71 +127,92 @@ def _sensor(rng, c, noise):
     "Image c [3,H,W] with Gaussian sensor noise (std `noise`), clipped to [0, 1]."
     return np.clip(c + noise * rng.standard_normal(c.shape, dtype=np.float32), 0, 1)
 
+# %% ../nbs/01_data.ipynb #5063ad78
 def _compose(self: SyntheticStereo, rng, layers, i) -> dict:
     "Render both views from the surface layers; exact disparities and validity for both views."
     fL, fR, disp, valid, disp_r, valid_r = _compose_layers(layers, self.W)
     cL, cR = fL[:3], fR[:3]
     left, right = _sensor(rng, cL, self.noise), _sensor(rng, cR, self.noise)
     return dict(left=_t(left), right=_t(right), **_gt(disp, valid, disp_r, valid_r, self.S),
-                specular=_t(fL[3] > self.spec_thresh, torch.bool), specular_right=_t(fR[3] > self.spec_thresh, torch.bool),
-                f=self.f, baseline=self.baseline, doffs=0.0, Q=stereo_Q(self.f, self.baseline, self.cx, self.cy),
+                specular=_t(fL[3] > self.spec_thresh, torch.bool),
+                specular_right=_t(fR[3] > self.spec_thresh, torch.bool),
+                f=self.f, baseline=self.baseline, doffs=0.0,
+                Q=stereo_Q(self.f, self.baseline, self.cx, self.cy),
                 name=f'synthetic_s{self.seed}_{i:05d}',
-                clean_left=_t(np.clip(cL, 0, 1)), clean_right=_t(np.clip(cR, 0, 1)), spec_left=_t(fL[3]), spec_right=_t(fR[3]))
+                clean_left=_t(np.clip(cL, 0, 1)), clean_right=_t(np.clip(cR, 0, 1)),
+                spec_left=_t(fL[3]), spec_right=_t(fR[3]))
 
 # %% ../nbs/01_data.ipynb #59dbc164
 class FlyingShapes(Dataset):
-    "SceneFlow-like out-of-domain stereo pairs (textured shapes on planes over a plane) with exact GT, per (seed, index)."
-    def __init__(self, n: int, height: int, width: int, max_disp: float, seed: int = 0, labelled: bool = True,
-                 shapes=(4, 10), slant: float = 0.5, noise: float = 0.0, baseline: float = 1.0, focal: float | None = None,
-                 disp_range=(0.02, 0.97)):
+    ("SceneFlow-like out-of-domain stereo pairs (textured shapes on planes over a plane) with "
+     "exact GT, per (seed, index).")
+    def __init__(self, n: int, height: int, width: int, max_disp: float, seed: int = 0,
+                 labelled: bool = True, shapes=(4, 10), slant: float = 0.5, noise: float = 0.0,
+                 baseline: float = 1.0, focal: float | None = None, disp_range=(0.02, 0.97)):
         _check_dims('FlyingShapes', n, height, width, max_disp, seed)
         r0, r1 = disp_range
-        if not 0 < r0 < r1 < 1: raise DataError(f'FlyingShapes: disp_range={disp_range!r} must satisfy 0 < lo < hi < 1')
-        if not (len(shapes) == 2 and 0 <= shapes[0] <= shapes[1]): raise DataError(f'FlyingShapes: shapes={shapes!r} must be (min, max) counts')
-        if not 0 <= slant <= 1: raise DataError(f'FlyingShapes: slant={slant!r} must be a probability')
-        if not 0 <= noise < 0.5 or baseline <= 0: raise DataError(f'FlyingShapes: noise={noise!r} must be in [0, 0.5), baseline={baseline!r} > 0')
-        self.n, self.H, self.W, self.S, self.seed, self.labelled = int(n), int(height), int(width), float(max_disp), int(seed), labelled
-        self.shapes, self.slant, self.noise, self.baseline, self.disp_range = tuple(int(v) for v in shapes), float(slant), noise, float(baseline), (r0, r1)
+        if not 0 < r0 < r1 < 1:
+            raise DataError(f'FlyingShapes: disp_range={disp_range!r} must satisfy 0 < lo < hi < 1')
+        if not (len(shapes) == 2 and 0 <= shapes[0] <= shapes[1]):
+            raise DataError(f'FlyingShapes: shapes={shapes!r} must be (min, max) counts')
+        if not 0 <= slant <= 1:
+            raise DataError(f'FlyingShapes: slant={slant!r} must be a probability')
+        if not 0 <= noise < 0.5 or baseline <= 0:
+            raise DataError(f'FlyingShapes: noise={noise!r} must be in [0, 0.5), '
+                            f'baseline={baseline!r} > 0')
+        self.n, self.H, self.W, self.S, self.seed, self.labelled = (
+            int(n), int(height), int(width), float(max_disp), int(seed), labelled)
+        self.shapes, self.slant, self.noise, self.baseline, self.disp_range = (
+            tuple(int(v) for v in shapes), float(slant), noise, float(baseline), (r0, r1))
         self.f = float(focal) if focal else 0.8 * self.W
         self.cx, self.cy = (self.W - 1) / 2, (self.H - 1) / 2
 
     def __len__(self): return self.n
 
     def texture(self, rng, U, Y, W):
-        "The albedo [3, H, N] of one layer on its surface grid U, Y (subclasses bring other textures)."
+        ("The albedo [3, H, N] of one layer on its surface grid U, Y (subclasses bring other "
+         "textures).")
         return _colourful(rng, U, Y, W)
 
-    def __getitem__(self, i: int) -> dict:
-        "Sample i as a contract dict (GT keys only when labelled)."
-        if not -self.n <= i < self.n: raise IndexError(f'FlyingShapes: index {i} out of range for {self.n} samples')
-        i = i % self.n
-        rng = np.random.default_rng([self.seed, i, 1])             # its own stream: never the scenes of SyntheticStereo
-        H, W, S = self.H, self.W, self.S
-        N = (W + int(math.ceil(S)) + 2) * _SS
-        L = (N - 1) / _SS                                            # the grid spans u in [0, L]
-        U, Y = np.meshgrid(np.arange(N, dtype=np.float32) / _SS, np.arange(H, dtype=np.float32))
-        r0, r1 = self.disp_range
-        lo, hi = r0 * S, r1 * S
-        mid = lo + (hi - lo) * rng.uniform(0.15, 0.5)               # background below mid, shapes above
-        plane = lambda d0, b, c, uc, yc: (d0 + b * (U - uc) + c * (Y - yc)).astype(np.float32)
-        layers = [dict(D=plane(*_plane(rng, lo, mid, W / 2, H / 2, L, H, rng.random() < 0.7), W / 2, H / 2), mask=None)]
-        for _ in range(int(rng.integers(self.shapes[0], self.shapes[1] + 1))):
-            uc, yc, ext, mask = _shape(rng, W, H)
-            y0, y1 = max(0, math.floor(yc - ext)), min(H, math.ceil(yc + ext) + 1)          # its bounding box on the grid
-            c0, c1 = max(0, math.floor((uc - ext) * _SS)), min(N, math.ceil((uc + ext) * _SS) + 2)
-            if y1 - y0 < 1 or c1 - c0 < 2: continue                                       # off the grid
-            D = plane(*_plane(rng, mid, hi, uc, yc, L, H, rng.random() < self.slant), uc, yc)
-            layers.append(dict(D=D, mask=mask, rows=(y0, y1), box=(y0, y1, c0, c1)))
-        for l in layers:                                            # textures only where the layer can be seen
-            y0, y1, c0, c1 = l.get('box', (0, H, 0, N))
-            tex = np.zeros((3, H, N), np.float32)
-            tex[:, y0:y1, c0:c1] = self.texture(rng, U[y0:y1, c0:c1], Y[y0:y1, c0:c1], W)
-            l['L'], l['R'] = tex[:, :, :W * _SS:_SS], tex
-        fL, fR, disp, valid, disp_r, valid_r = _compose_layers(layers, W)
-        s = dict(left=_t(_sensor(rng, fL, self.noise)), right=_t(_sensor(rng, fR, self.noise)))
-        if self.labelled: s.update(_gt(disp, valid, disp_r, valid_r, S))
-        return dict(s, f=self.f, baseline=self.baseline, doffs=0.0, Q=stereo_Q(self.f, self.baseline, self.cx, self.cy),
-                    name=f'flyingshapes_s{self.seed}_{i:05d}')
+# %% ../nbs/01_data.ipynb #1c65f339
+def _flyingshapes_getitem(self: FlyingShapes, i: int) -> dict:
+    "Sample i as a contract dict (GT keys only when labelled)."
+    if not -self.n <= i < self.n:
+        raise IndexError(f'FlyingShapes: index {i} out of range for {self.n} samples')
+    i = i % self.n
+    # its own stream: never the scenes of SyntheticStereo
+    rng = np.random.default_rng([self.seed, i, 1])
+    H, W, S = self.H, self.W, self.S
+    N = (W + int(math.ceil(S)) + 2) * _SS
+    L = (N - 1) / _SS                                            # the grid spans u in [0, L]
+    U, Y = np.meshgrid(np.arange(N, dtype=np.float32) / _SS, np.arange(H, dtype=np.float32))
+    r0, r1 = self.disp_range
+    lo, hi = r0 * S, r1 * S
+    mid = lo + (hi - lo) * rng.uniform(0.15, 0.5)               # background below mid, shapes above
+    plane = lambda d0, b, c, uc, yc: (d0 + b * (U - uc) + c * (Y - yc)).astype(np.float32)
+    layers = [dict(D=plane(*_plane(rng, lo, mid, W / 2, H / 2, L, H, rng.random() < 0.7),
+                           W / 2, H / 2), mask=None)]
+    for _ in range(int(rng.integers(self.shapes[0], self.shapes[1] + 1))):
+        uc, yc, ext, mask = _shape(rng, W, H)
+        # its bounding box on the grid
+        y0, y1 = max(0, math.floor(yc - ext)), min(H, math.ceil(yc + ext) + 1)
+        c0, c1 = max(0, math.floor((uc - ext) * _SS)), min(N, math.ceil((uc + ext) * _SS) + 2)
+        if y1 - y0 < 1 or c1 - c0 < 2: continue                     # off the grid
+        D = plane(*_plane(rng, mid, hi, uc, yc, L, H, rng.random() < self.slant), uc, yc)
+        layers.append(dict(D=D, mask=mask, rows=(y0, y1), box=(y0, y1, c0, c1)))
+    for l in layers:                                    # textures only where the layer can be seen
+        y0, y1, c0, c1 = l.get('box', (0, H, 0, N))
+        tex = np.zeros((3, H, N), np.float32)
+        tex[:, y0:y1, c0:c1] = self.texture(rng, U[y0:y1, c0:c1], Y[y0:y1, c0:c1], W)
+        l['L'], l['R'] = tex[:, :, :W * _SS:_SS], tex
+    fL, fR, disp, valid, disp_r, valid_r = _compose_layers(layers, W)
+    s = dict(left=_t(_sensor(rng, fL, self.noise)), right=_t(_sensor(rng, fR, self.noise)))
+    if self.labelled: s.update(_gt(disp, valid, disp_r, valid_r, S))
+    return dict(s, f=self.f, baseline=self.baseline, doffs=0.0,
+                Q=stereo_Q(self.f, self.baseline, self.cx, self.cy),
+                name=f'flyingshapes_s{self.seed}_{i:05d}')
+
+FlyingShapes.__getitem__ = _flyingshapes_getitem
 
 # %% ../nbs/01_data.ipynb #6790857a
 def _check_image(img, what: str, batched_ok: bool = True) -> torch.Tensor:
@@ -178,20 +220,25 @@ def _check_image(img, what: str, batched_ok: bool = True) -> torch.Tensor:
     if not isinstance(img, torch.Tensor): img = torch.as_tensor(np.asarray(img))
     ok = img.dim() == 3 or (batched_ok and img.dim() == 4)
     if not ok or img.shape[-3] != 3:
-        raise DataError(f'{what}: expected an RGB image [3,H,W]{" or [B,3,H,W]" if batched_ok else ""}, got shape {tuple(img.shape)}')
+        raise DataError(f'{what}: expected an RGB image [3,H,W]'
+                        f'{" or [B,3,H,W]" if batched_ok else ""}, got shape {tuple(img.shape)}')
     if img.dtype == torch.uint8: img = img.float() / 255
-    elif not img.is_floating_point(): raise DataError(f'{what}: expected a float image in [0, 1] (or uint8), got {img.dtype}')
+    elif not img.is_floating_point():
+        raise DataError(f'{what}: expected a float image in [0, 1] (or uint8), got {img.dtype}')
     return img
 
+# %% ../nbs/01_data.ipynb #1d9166fb
 def reflective_mask(img: torch.Tensor, sat: float = 0.1, val: float = 0.9) -> torch.Tensor:
-    "Reflective pixels (HSV saturation < sat and value > val, Sec. III-D): [3,H,W] -> [H,W] or [B,3,H,W] -> [B,H,W] bool."
+    ("Reflective pixels (HSV saturation < sat and value > val, Sec. III-D): [3,H,W] -> [H,W] or "
+     "[B,3,H,W] -> [B,H,W] bool.")
     img = _check_image(img, 'reflective_mask')
     v, mn = img.amax(-3), img.amin(-3)                              # [..., H, W]
     s = torch.where(v > 0, (v - mn) / v.clamp_min(1e-12), torch.zeros_like(v))
     return (s < sat) & (v > val)
 
 # %% ../nbs/01_data.ipynb #9fe80f20
-def sanitize_disp(disp: torch.Tensor, valid: torch.Tensor | None = None, max_disp: float | None = None):
+def sanitize_disp(disp: torch.Tensor, valid: torch.Tensor | None = None,
+                  max_disp: float | None = None):
     "(disp, valid) with NaN/inf/<=0 (and >= max_disp) marked invalid and set to 0."
     disp = torch.as_tensor(disp)
     if not disp.is_floating_point(): disp = disp.float()
@@ -199,93 +246,118 @@ def sanitize_disp(disp: torch.Tensor, valid: torch.Tensor | None = None, max_dis
     if max_disp is not None: ok &= disp < max_disp
     if valid is not None:
         valid = torch.as_tensor(valid)
-        if valid.shape != disp.shape: raise DataError(f'sanitize_disp: valid {tuple(valid.shape)} and disp {tuple(disp.shape)} differ')
+        if valid.shape != disp.shape:
+            raise DataError(f'sanitize_disp: valid {tuple(valid.shape)} and disp '
+                            f'{tuple(disp.shape)} differ')
         ok &= valid.bool()
     return torch.where(ok, disp, torch.zeros_like(disp)), ok
 
 # %% ../nbs/01_data.ipynb #6b9df916
-_PAIRS = (('left', 'right'), ('disp', 'disp_right'), ('valid', 'valid_right'), ('valid_noc', 'valid_noc_right'),
-          ('specular', 'specular_right'), ('reflective', 'reflective_right'))
+_PAIRS = (('left', 'right'), ('disp', 'disp_right'), ('valid', 'valid_right'),
+          ('valid_noc', 'valid_noc_right'), ('specular', 'specular_right'),
+          ('reflective', 'reflective_right'))
 _RIGHT = {b for _, b in _PAIRS}
 
 def _is_map(k, v) -> bool:
     "Is sample entry k a per-pixel tensor (image or [H,W] map)?"
     return isinstance(v, torch.Tensor) and k != 'Q' and v.dim() >= 2
 
+# %% ../nbs/01_data.ipynb #03f17be9
 def check_sample(s: dict, what: str = 'sample') -> tuple[int, int]:
     "Check a sample dict (RGB left/right of one size, every map [H,W]); return (H, W)."
     what = f"{what} {s.get('name', '')!s}".strip() if isinstance(s, dict) else what
-    if not isinstance(s, dict): raise DataError(f'{what}: expected a sample dict, got {type(s).__name__}')
+    if not isinstance(s, dict):
+        raise DataError(f'{what}: expected a sample dict, got {type(s).__name__}')
     for k in ('left', 'right'):
         if k not in s: raise DataError(f'{what}: missing {k!r}')
         _check_image(s[k], f'{what}: {k}', batched_ok=False)
     if tuple(s['left'].shape) != tuple(s['right'].shape):
-        raise DataError(f"{what}: left {tuple(s['left'].shape)} and right {tuple(s['right'].shape)} differ in size")
+        raise DataError(f"{what}: left {tuple(s['left'].shape)} and right "
+                        f"{tuple(s['right'].shape)} differ in size")
     H, W = s['left'].shape[-2:]
     for k, v in s.items():
         if _is_map(k, v) and k not in ('left', 'right') and tuple(v.shape) != (H, W):
-            raise DataError(f'{what}: {k!r} has shape {tuple(v.shape)}, expected [H, W] = ({H}, {W})')
+            raise DataError(f'{what}: {k!r} has shape {tuple(v.shape)}, '
+                            f'expected [H, W] = ({H}, {W})')
     return H, W
 
+# %% ../nbs/01_data.ipynb #fe71ff7b
 def hflip_stereo(s: dict) -> dict:
-    "Mirror both views and swap them (new left = mirrored right, with the right-view GT); Q follows."
+    ("Mirror both views and swap them (new left = mirrored right, with the right-view GT); "
+     "Q follows.")
     H, W = check_sample(s, 'hflip_stereo')
     if 'disp' in s and 'disp_right' not in s:
-        raise DataError(f"hflip_stereo {s.get('name', '')}: a labelled sample needs 'disp_right' to be flipped")
+        raise DataError(f"hflip_stereo {s.get('name', '')}: a labelled sample needs 'disp_right' "
+                        f"to be flipped")
     out = {k: v for k, v in s.items() if not _is_map(k, v)}
     for a, b in _PAIRS:
         if a in s and b in s: out[a], out[b] = s[b].flip(-1), s[a].flip(-1)
     if 'Q' in s:
         Q = s['Q'].clone(); doffs = float(Q[3, 3] / Q[3, 2])
-        Q[0, 3] = -(W - 1 - (-float(s['Q'][0, 3]) + doffs))             # principal point of the mirrored right camera
+        # principal point of the mirrored right camera
+        Q[0, 3] = -(W - 1 - (-float(s['Q'][0, 3]) + doffs))
         out['Q'] = Q
     return out
 
 # %% ../nbs/01_data.ipynb #539a3859
 class Augment:
-    "Training augmentation: random crop, stereo flip (view swap), gamma and brightness; `aug(sample, g)`."
+    ("Training augmentation: random crop, stereo flip (view swap), gamma and brightness; "
+     "`aug(sample, g)`.")
     def __init__(self, cfg, asymmetric: bool = False):
         self.cfg, self.asymmetric = cfg, asymmetric
 
     def _rand(self, g, lo, hi): return lo + (hi - lo) * float(torch.rand((), generator=g))
 
-    def __call__(self, sample: dict, g: torch.Generator | None = None) -> dict:
-        "The augmented copy of `sample`; every random draw comes from `g`."
-        c = self.cfg
-        H, W = check_sample(sample, 'Augment')
-        s = dict(sample)
-        for k in ('left', 'right'): s[k] = _check_image(s[k], f'Augment: {k}', batched_ok=False).clamp(0, 1)
-        for d, v in (('disp', 'valid'), ('disp_right', 'valid_right')):
-            if d in s: s[d], s[v] = sanitize_disp(s[d], s.get(v), c.max_disp)
-        if 'valid_noc' in s and 'valid' in s: s['valid_noc'] = s['valid_noc'].bool()
-        ch, cw = c.crop_h, c.crop_w
-        if H < ch or W < cw: raise DataError(f"Augment {s.get('name', '')}: image {H}x{W} is smaller than the crop {ch}x{cw}")
-        y0 = int(torch.randint(0, H - ch + 1, (1,), generator=g)); x0 = int(torch.randint(0, W - cw + 1, (1,), generator=g))
-        coin = float(torch.rand((), generator=g)) < 0.5
-        pg = [(self._rand(g, *c.gamma_range), self._rand(g, *c.brightness_range)) for _ in range(2 if self.asymmetric else 1)]
-        s = {k: v[..., y0:y0 + ch, x0:x0 + cw] if _is_map(k, v) else v for k, v in s.items()}   # the same window in both views
-        if 'Q' in s: s['Q'] = s['Q'].clone(); s['Q'][0, 3] += x0; s['Q'][1, 3] += y0
-        xs = torch.arange(cw, dtype=torch.float32)
-        for d, v, sign in (('disp', 'valid', -1), ('disp_right', 'valid_right', 1)):   # matches must stay inside the crop
-            if d in s:
-                x_m = xs + sign * s[d]
-                s[v] = s[v] & (x_m >= 0) & (x_m <= cw - 1); s[d] = torch.where(s[v], s[d], torch.zeros_like(s[d]))
-        if 'valid_noc' in s and 'valid' in s: s['valid_noc'] = s['valid_noc'] & s['valid']
-        flip = c.hflip and coin and ('disp' not in s or 'disp_right' in s)
-        if flip: s = hflip_stereo(s)
-        s['flipped'] = flip
-        s['reflective'] = reflective_mask(s['left'], c.reflect_sat, c.reflect_val)      # before the photometric shift
-        s['reflective_right'] = reflective_mask(s['right'], c.reflect_sat, c.reflect_val)
-        for k, (gam, bri) in zip(('left', 'right'), pg * 2 if len(pg) == 1 else pg):
-            s[k] = (s[k] ** gam * bri).clamp(0, 1)
-        return s
-
 # %% ../nbs/01_data.ipynb #6a1d5763
+def _augment_call(self: Augment, sample: dict, g: torch.Generator | None = None) -> dict:
+    "The augmented copy of `sample`; every random draw comes from `g`."
+    c = self.cfg
+    H, W = check_sample(sample, 'Augment'); s = dict(sample)
+    for k in ('left', 'right'):
+        s[k] = _check_image(s[k], f'Augment: {k}', batched_ok=False).clamp(0, 1)
+    for d, v in (('disp', 'valid'), ('disp_right', 'valid_right')):
+        if d in s: s[d], s[v] = sanitize_disp(s[d], s.get(v), c.max_disp)
+    if 'valid_noc' in s and 'valid' in s: s['valid_noc'] = s['valid_noc'].bool()
+    ch, cw = c.crop_h, c.crop_w
+    if H < ch or W < cw:
+        raise DataError(f"Augment {s.get('name', '')}: image {H}x{W} is smaller than the crop "
+                        f"{ch}x{cw}")
+    y0 = int(torch.randint(0, H - ch + 1, (1,), generator=g))
+    x0 = int(torch.randint(0, W - cw + 1, (1,), generator=g))
+    coin = float(torch.rand((), generator=g)) < 0.5
+    pg = [(self._rand(g, *c.gamma_range), self._rand(g, *c.brightness_range))
+          for _ in range(2 if self.asymmetric else 1)]
+    # the same window in both views
+    s = {k: v[..., y0:y0 + ch, x0:x0 + cw] if _is_map(k, v) else v for k, v in s.items()}
+    if 'Q' in s: s['Q'] = s['Q'].clone(); s['Q'][0, 3] += x0; s['Q'][1, 3] += y0
+    xs = torch.arange(cw, dtype=torch.float32)
+    # matches must stay inside the crop
+    for d, v, sign in (('disp', 'valid', -1), ('disp_right', 'valid_right', 1)):
+        if d in s:
+            x_m = xs + sign * s[d]
+            s[v] = s[v] & (x_m >= 0) & (x_m <= cw - 1)
+            s[d] = torch.where(s[v], s[d], torch.zeros_like(s[d]))
+    if 'valid_noc' in s and 'valid' in s: s['valid_noc'] = s['valid_noc'] & s['valid']
+    flip = c.hflip and coin and ('disp' not in s or 'disp_right' in s)
+    if flip: s = hflip_stereo(s)
+    s['flipped'] = flip
+    s['reflective'] = reflective_mask(s['left'], c.reflect_sat, c.reflect_val)  # before the shift
+    s['reflective_right'] = reflective_mask(s['right'], c.reflect_sat, c.reflect_val)
+    for k, (gam, bri) in zip(('left', 'right'), pg * 2 if len(pg) == 1 else pg):
+        s[k] = (s[k] ** gam * bri).clamp(0, 1)
+    return s
+
+Augment.__call__ = _augment_call
+
+# %% ../nbs/01_data.ipynb #c179e5e7
 def item_seed(seed: int, epoch: int, index: int) -> int:
     "A 63-bit generator seed from (seed, epoch, index), well mixed."
-    if min(seed, epoch, index) < 0: raise DataError(f'item_seed: seed={seed}, epoch={epoch}, index={index} must be >= 0')
-    return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1, np.uint64)[0] >> np.uint64(1))
+    if min(seed, epoch, index) < 0:
+        raise DataError(f'item_seed: seed={seed}, epoch={epoch}, index={index} must be >= 0')
+    return int(np.random.SeedSequence([seed, epoch, index]).generate_state(1, np.uint64)[0]
+               >> np.uint64(1))
 
+# %% ../nbs/01_data.ipynb #ee4b282d
 class AugmentedDataset(Dataset):
     "`base` with `Augment(cfg)` applied to item i with a generator seeded from (seed, epoch, i)."
     def __init__(self, base, cfg, seed: int = 0, asymmetric: bool = False):
@@ -301,15 +373,18 @@ class AugmentedDataset(Dataset):
 
 # %% ../nbs/01_data.ipynb #01f9a0d0
 def pad_to_multiple(x: torch.Tensor, m: int = 16):
-    "Replicate-pad x [..., H, W] at the bottom/right to multiples of m -> (padded, pads=(left, right, top, bottom))."
+    ("Replicate-pad x [..., H, W] at the bottom/right to multiples of m -> "
+     "(padded, pads=(left, right, top, bottom)).")
     if m < 1: raise DataError(f'pad_to_multiple: m={m} must be >= 1')
-    if x.dim() < 2: raise DataError(f'pad_to_multiple: x must be [..., H, W], got shape {tuple(x.shape)}')
+    if x.dim() < 2:
+        raise DataError(f'pad_to_multiple: x must be [..., H, W], got shape {tuple(x.shape)}')
     H, W = x.shape[-2:]
     ph, pw = -H % m, -W % m
     if ph: x = x.index_select(-2, torch.arange(H + ph, device=x.device).clamp(max=H - 1))
     if pw: x = x.index_select(-1, torch.arange(W + pw, device=x.device).clamp(max=W - 1))
     return x, (0, pw, 0, ph)
 
+# %% ../nbs/01_data.ipynb #7a0d80bd
 def unpad(y: torch.Tensor, pads) -> torch.Tensor:
     "Undo `pad_to_multiple` on y [..., H', W'] (pads = (left, right, top, bottom))."
     l, r, t, b = pads
@@ -317,7 +392,8 @@ def unpad(y: torch.Tensor, pads) -> torch.Tensor:
 
 # %% ../nbs/01_data.ipynb #f68166a9
 def collate(samples: list) -> dict:
-    "Batch sample dicts: tensors stacked [B, ...], numbers -> tensor [B], other values (names) -> list."
+    ("Batch sample dicts: tensors stacked [B, ...], numbers -> tensor [B], other values (names) -> "
+     "list.")
     if not samples: raise DataError('collate: empty list of samples')
     keys = [k for k in samples[0] if all(k in s for s in samples)]
     out = {}
@@ -325,9 +401,11 @@ def collate(samples: list) -> dict:
         vals = [s[k] for s in samples]
         if all(isinstance(v, torch.Tensor) for v in vals):
             if len({tuple(v.shape) for v in vals}) > 1:
-                raise DataError(f'collate: {k!r} has different shapes in one batch: {sorted({tuple(v.shape) for v in vals})}')
+                raise DataError(f'collate: {k!r} has different shapes in one batch: '
+                                f'{sorted({tuple(v.shape) for v in vals})}')
             out[k] = torch.stack(vals)
         elif all(isinstance(v, bool) for v in vals): out[k] = torch.tensor(vals)
-        elif all(isinstance(v, numbers.Real) for v in vals): out[k] = torch.tensor([float(v) for v in vals], dtype=torch.float32)
+        elif all(isinstance(v, numbers.Real) for v in vals):
+            out[k] = torch.tensor([float(v) for v in vals], dtype=torch.float32)
         else: out[k] = list(vals)
     return out

@@ -5,8 +5,9 @@
 # %% ../nbs/02_datasets.ipynb #95a138d0
 from __future__ import annotations
 from torch.utils.data import Dataset
-from .formats import *         # the readers, writers and loaders of appendix 94, importable from here
-from .formats import _decode, _dir, _file, _first, _video_frames   # (bsdual.owndata uses these)
+# the readers, writers and loaders of appendix 94, importable from here
+from .formats import *
+from .formats import _decode, _dir, _file, _first, _video_frames  # (bsdual.owndata uses them)
 
 # %% auto #0
 __all__ = ['DATASETS', 'DATASET_NAMES', 'folder_dataset', 'video_dataset', 'synthetic_dataset', 'get_dataset',
@@ -18,6 +19,7 @@ def _owndata(name: str):
     import importlib
     return getattr(importlib.import_module('bsdual.owndata'), name)
 
+# %% ../nbs/02_datasets.ipynb #fd5bfbbe
 def folder_dataset(root, split: str = 'train', labelled: bool = True, **kw):
     "Your pairs: ROOT/left/, ROOT/right/ (same names), optional disp/ and calibration."
     return _owndata('FolderStereo')(root, split=split, labelled=labelled, **kw)
@@ -26,41 +28,51 @@ def video_dataset(root, split: str = 'train', labelled: bool = False, **kw):
     "The unlabelled pairs of a stereo video: side by side, top-bottom or two files (`VideoStereo`)."
     return _owndata('VideoStereo')(root, split=split, labelled=labelled, **kw)
 
-# %% ../nbs/02_datasets.ipynb #fd5bfbbe
+# %% ../nbs/02_datasets.ipynb #48c1d2e5
 _SYNTH_SEED = {'train': 0, 'val': 1, 'test': 2, 'pretrain': 3}
 
-def synthetic_dataset(split: str = 'train', labelled: bool = True, cfg=None, n=None, height=None, width=None, seed=None, **kw):
-    "`bsdual.data.SyntheticStereo` (`FlyingShapes` for 'pretrain', the SceneFlow stand-in) sized by `cfg.synth_*`, one seed per split (and stream)."
+def synthetic_dataset(split: str = 'train', labelled: bool = True, cfg=None, n=None, height=None,
+                      width=None, seed=None, **kw):
+    ("`bsdual.data.SyntheticStereo` (`FlyingShapes` for 'pretrain', the SceneFlow stand-in) sized "
+     "by `cfg.synth_*`, one seed per split (and stream).")
     from bsdual.data import SyntheticStereo, FlyingShapes
     if cfg is None:
         from bsdual.config import load_preset
         cfg = load_preset('tiny')
-    if split not in _SYNTH_SEED: raise DatasetError(f"synthetic: unknown split {split!r} ({', '.join(_SYNTH_SEED)})")
-    counts = {'train': cfg.synth_labelled if labelled else cfg.synth_unlabelled, 'val': cfg.synth_val, 'test': cfg.synth_test, 'pretrain': cfg.synth_pretrain}
-    seed = (cfg.seed if seed is None else seed) * 1000 + 100 * _SYNTH_SEED[split] + (0 if labelled else 50)
+    if split not in _SYNTH_SEED:
+        raise DatasetError(f"synthetic: unknown split {split!r} ({', '.join(_SYNTH_SEED)})")
+    counts = {'train': cfg.synth_labelled if labelled else cfg.synth_unlabelled,
+              'val': cfg.synth_val, 'test': cfg.synth_test, 'pretrain': cfg.synth_pretrain}
+    seed = ((cfg.seed if seed is None else seed) * 1000 + 100 * _SYNTH_SEED[split]
+            + (0 if labelled else 50))
     general = ((split == 'pretrain' and cfg.synth_pretrain_domain == 'general')
                or (split == 'train' and labelled and cfg.synth_label_domain == 'general'))
-    if general:                                      # natural textures + endoscopic scenes (lesson 19)
+    if general:                                 # natural textures + endoscopic scenes (lesson 19)
         from bsdual.general import general_dataset
         return general_dataset(counts[split] if n is None else n, height or cfg.synth_h,
                                width or cfg.synth_w, cfg.max_disp, seed=seed, labelled=labelled)
-    shapes = split == 'pretrain' or (split == 'train' and labelled and cfg.synth_label_domain == 'shapes')
-    gen = FlyingShapes if shapes else SyntheticStereo      # 'shapes': labels from another domain only
-    return gen(counts[split] if n is None else n, height or cfg.synth_h, width or cfg.synth_w, cfg.max_disp,
-               seed=seed, labelled=labelled, **kw)
+    shapes = split == 'pretrain' or (split == 'train' and labelled
+                                     and cfg.synth_label_domain == 'shapes')
+    gen = FlyingShapes if shapes else SyntheticStereo  # 'shapes': labels from another domain only
+    return gen(counts[split] if n is None else n, height or cfg.synth_h, width or cfg.synth_w,
+               cfg.max_disp, seed=seed, labelled=labelled, **kw)
 
 # %% ../nbs/02_datasets.ipynb #7eff617f
-DATASETS = {'synthetic': None, 'scared': SCARED, 'servct': SERVCT, 'kitti2012': KITTI2012, 'eth3d': ETH3D,
-            'sceneflow': SceneFlow, 'middlebury': Middlebury,
+DATASETS = {'synthetic': None, 'scared': SCARED, 'servct': SERVCT, 'kitti2012': KITTI2012,
+            'eth3d': ETH3D, 'sceneflow': SceneFlow, 'middlebury': Middlebury,
             'folder': folder_dataset, 'video': video_dataset}
 DATASET_NAMES = tuple(DATASETS)
 
-def get_dataset(name: str, root=None, split: str = 'train', labelled: bool = True, cfg=None, **kw) -> Dataset:
+def get_dataset(name: str, root=None, split: str = 'train', labelled: bool = True, cfg=None,
+                **kw) -> Dataset:
     "The dataset `name` (one of DATASET_NAMES) at `root`: a torch Dataset of sample dicts."
     key = str(name).lower().replace('-', '').replace('_', '')
-    if key not in DATASETS: raise DatasetError(f"unknown dataset {name!r} (known: {', '.join(DATASET_NAMES)})")
+    if key not in DATASETS:
+        raise DatasetError(f"unknown dataset {name!r} (known: {', '.join(DATASET_NAMES)})")
     if key == 'synthetic': return synthetic_dataset(split, labelled, cfg, **kw)
-    if root is None: raise DatasetError(f"dataset {name!r} needs root= (the folder holding the downloaded dataset)")
+    if root is None:
+        raise DatasetError(f"dataset {name!r} needs root= (the folder holding the downloaded "
+                           f"dataset)")
     try: return DATASETS[key](root, split=split, labelled=labelled, **kw)
     except TypeError as e:
         if 'unexpected keyword' in str(e): raise DatasetError(f'{name}: {e}') from None
@@ -68,10 +80,13 @@ def get_dataset(name: str, root=None, split: str = 'train', labelled: bool = Tru
 
 # %% ../nbs/02_datasets.ipynb #513d3f17
 def write_example_tree(name: str, root, **kw) -> dict:
-    "Write a tiny tree of dataset `name` in its real on-disk format (for tests and demos); returns its truth."
-    fns = {'scared': example_scared, 'servct': example_servct, 'kitti2012': example_kitti2012, 'eth3d': example_eth3d,
-           'sceneflow': example_sceneflow, 'middlebury': example_middlebury,
+    ("Write a tiny tree of dataset `name` in its real on-disk format (for tests and demos); "
+     "returns its truth.")
+    fns = {'scared': example_scared, 'servct': example_servct, 'kitti2012': example_kitti2012,
+           'eth3d': example_eth3d, 'sceneflow': example_sceneflow, 'middlebury': example_middlebury,
            'folder': lambda root, **kw: _owndata('example_folder')(root, **kw)}
     key = str(name).lower().replace('-', '').replace('_', '')
-    if key not in fns: raise DatasetError(f"write_example_tree: no example for {name!r} (have: {', '.join(fns)})")
+    if key not in fns:
+        raise DatasetError(f"write_example_tree: no example for {name!r} "
+                           f"(have: {', '.join(fns)})")
     return fns[key](root, **kw)

@@ -12,14 +12,16 @@ __all__ = ['THRESHOLDS', 'TABLES', 'ERROR_EDGES', 'ERROR_COLORS', 'to_numpy', 'd
            'paired_ttest', 'scared_depth_protocol', 'table_columns', 'format_table', 'colorize_error', 'error_legend',
            'colorize_disparity', 'colorize_confidence']
 
-# %% ../nbs/11_metrics.ipynb #084648c7
+# %% ../nbs/11_metrics.ipynb #b0c64f7f
 THRESHOLDS = (1, 2, 3, 4, 5)
 
+# %% ../nbs/11_metrics.ipynb #8e2ad35a
 def to_numpy(x, dtype=np.float64) -> np.ndarray:
     "A torch tensor or array-like as a numpy array of `dtype` (on the CPU)."
     if hasattr(x, 'detach'): x = x.detach().cpu().numpy()
     return np.asarray(x, dtype=dtype)
 
+# %% ../nbs/11_metrics.ipynb #084648c7
 def disp_to_depth(disp, f: float, baseline: float, doffs: float = 0.0) -> np.ndarray:
     "Depth Z = f·B/(d + doffs) (units of B); NaN where d + doffs <= 0 or d is not finite."
     d = to_numpy(disp) + doffs
@@ -35,7 +37,8 @@ def _block(err, scored, valid, derr=None, dscored=None, thresholds=THRESHOLDS) -
     r = {'n_px': n, 'density': 100.0 * n / n_valid if n_valid else math.nan}
     for t in thresholds:
         r[f'out{t:g}'] = 100.0 * float((e > t).mean()) if n else math.nan
-        r[f'out{t:g}_holes'] = 100.0 * float((e > t).sum() + (n_valid - n)) / n_valid if n_valid else math.nan
+        r[f'out{t:g}_holes'] = (100.0 * float((e > t).sum() + (n_valid - n)) / n_valid
+                                if n_valid else math.nan)
     r['mae'] = float(e.mean()) if n else math.nan
     r['rmse'] = float(np.sqrt((e ** 2).mean())) if n else math.nan
     if derr is not None:
@@ -45,16 +48,21 @@ def _block(err, scored, valid, derr=None, dscored=None, thresholds=THRESHOLDS) -
         r['depth_density'] = 100.0 * de.size / n_valid if n_valid else math.nan
     return r
 
+# %% ../nbs/11_metrics.ipynb #96b6cfc0
 def disparity_metrics(pred, gt, valid, valid_noc=None, f=None, baseline=None, doffs=0.0,
                       pred_valid=None, gt_depth=None, thresholds=THRESHOLDS) -> dict:
-    "Per-sample metrics of disparity `pred` vs `gt` on the `valid` mask (holes: NaN or ~`pred_valid`)."
+    ("Per-sample metrics of disparity `pred` vs `gt` on the `valid` mask (holes: NaN or "
+     "~`pred_valid`).")
     pred, gt = to_numpy(pred), to_numpy(gt)                         # [H, W]
     valid = to_numpy(valid, bool)
     if pred.shape != gt.shape or valid.shape != gt.shape:
-        raise ValueError(f'disparity_metrics: shapes differ: pred {pred.shape}, gt {gt.shape}, valid {valid.shape}')
+        raise ValueError(f'disparity_metrics: shapes differ: pred {pred.shape}, gt {gt.shape}, '
+                         f'valid {valid.shape}')
     valid = valid & np.isfinite(gt)
-    has = np.isfinite(pred) if pred_valid is None else np.isfinite(pred) & to_numpy(pred_valid, bool)
-    err = np.abs(np.where(has, pred, 0.0) - np.where(valid, gt, 0.0))  # [H, W], only read where scored
+    has = (np.isfinite(pred) if pred_valid is None
+           else np.isfinite(pred) & to_numpy(pred_valid, bool))
+    # [H, W], only read where scored
+    err = np.abs(np.where(has, pred, 0.0) - np.where(valid, gt, 0.0))
     derr = dhas = None
     if f is not None and baseline is not None:
         zg = disp_to_depth(gt, f, baseline, doffs) if gt_depth is None else to_numpy(gt_depth)
@@ -62,41 +70,51 @@ def disparity_metrics(pred, gt, valid, valid_noc=None, f=None, baseline=None, do
         dhas = np.isfinite(zp) & np.isfinite(zg)
         derr = np.abs(np.nan_to_num(zp) - np.nan_to_num(zg))
     out = {'coverage': float(valid.mean())}
-    out.update(_block(err, valid & has, valid, derr, None if derr is None else valid & dhas, thresholds))
+    out.update(_block(err, valid & has, valid, derr, None if derr is None else valid & dhas,
+                      thresholds))
     if valid_noc is not None:
         vn = valid & to_numpy(valid_noc, bool)
         nb = _block(err, vn & has, vn, derr, None if derr is None else vn & dhas, thresholds)
         out.update({f'{k}_noc': v for k, v in nb.items()})
     return out
 
-# %% ../nbs/11_metrics.ipynb #9cc91037
+# %% ../nbs/11_metrics.ipynb #ef43df9b
 def summarize(rows, keys=None) -> dict:
     "Mean, std (ddof=1) and count over samples of each numeric key of the per-sample dicts `rows`."
     rows = list(rows)
-    keys = keys or [k for k in (rows[0] if rows else {}) if isinstance(rows[0][k], (int, float, np.floating, np.integer)) and not isinstance(rows[0][k], bool)]
+    keys = keys or [k for k in (rows[0] if rows else {})
+                    if isinstance(rows[0][k], (int, float, np.floating, np.integer))
+                    and not isinstance(rows[0][k], bool)]
     out = {}
     for k in keys:
         v = np.array([r[k] for r in rows if k in r], np.float64)
         v = v[np.isfinite(v)]
         out[k] = {'mean': float(v.mean()) if v.size else math.nan,
-                  'std': float(v.std(ddof=1)) if v.size > 1 else (0.0 if v.size else math.nan), 'n': int(v.size)}
+                  'std': float(v.std(ddof=1)) if v.size > 1 else (0.0 if v.size else math.nan),
+                  'n': int(v.size)}
     return out
 
+# %% ../nbs/11_metrics.ipynb #9cc91037
 def paired_ttest(a, b, key: str | None = None) -> dict:
     "Paired t-test of two methods' per-sample values (numbers, or dicts read at `key`)."
     from scipy import stats
     a = [r[key] for r in a] if key else list(a)
     b = [r[key] for r in b] if key else list(b)
-    if len(a) != len(b): raise ValueError(f'paired_ttest: {len(a)} vs {len(b)} samples; the pairs must match')
+    if len(a) != len(b):
+        raise ValueError(f'paired_ttest: {len(a)} vs {len(b)} samples; the pairs must match')
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     ok = np.isfinite(a) & np.isfinite(b)
-    if ok.sum() < 2: raise ValueError(f'paired_ttest: needs at least 2 paired finite values, got {int(ok.sum())}')
+    if ok.sum() < 2:
+        raise ValueError(f'paired_ttest: needs at least 2 paired finite values, '
+                         f'got {int(ok.sum())}')
     t, p = stats.ttest_rel(a[ok], b[ok])
-    return {'t': float(t), 'p': float(p), 'n': int(ok.sum()), 'mean_diff': float((a[ok] - b[ok]).mean())}
+    return {'t': float(t), 'p': float(p), 'n': int(ok.sum()),
+            'mean_diff': float((a[ok] - b[ok]).mean())}
 
 # %% ../nbs/11_metrics.ipynb #1165f88d
 def scared_depth_protocol(rows, min_coverage: float = 0.1):
-    "SCARED's rule: keep the frames whose GT covers >= `min_coverage` of the image; (kept, skipped names)."
+    ("SCARED's rule: keep the frames whose GT covers >= `min_coverage` of the image; "
+     "(kept, skipped names).")
     kept, skipped = [], []
     for i, r in enumerate(rows):
         if r['coverage'] >= min_coverage: kept.append(r)
@@ -104,38 +122,51 @@ def scared_depth_protocol(rows, min_coverage: float = 0.1):
     return kept, skipped
 
 # %% ../nbs/11_metrics.ipynb #c9483a04
-_COMMON = [('>1px (%)', 'out1'), ('>2px (%)', 'out2'), ('>3px (%)', 'out3'), ('MAE (px)', 'mae'), ('RMSE (px)', 'rmse')]
+_COMMON = [('>1px (%)', 'out1'), ('>2px (%)', 'out2'), ('>3px (%)', 'out3'), ('MAE (px)', 'mae'),
+           ('RMSE (px)', 'rmse')]
 TABLES = {
-    'scared': [('>1px (%)', 'out1'), ('>2px (%)', 'out2'), ('>3px (%)', 'out3'), ('Disparity MAE (px)', 'mae'),
-               ('Depth MAE (mm)', 'depth_mae')],
-    'servct': [('>3px Noc (%)', 'out3_noc'), ('>3px All (%)', 'out3'), ('Depth RMSE Noc (mm)', 'depth_rmse_noc'),
-               ('Depth RMSE All (mm)', 'depth_rmse'), ('Disp. RMSE Noc (px)', 'rmse_noc'), ('Disp. RMSE All (px)', 'rmse')],
-    'kitti2012': [('3px Out Noc (%)', 'out3_noc'), ('3px Out All (%)', 'out3'), ('5px Out Noc (%)', 'out5_noc'), ('5px Out All (%)', 'out5')],
-    'eth3d': [('Bad 4.0 (%)', 'out4_noc|out4'), ('Bad 1.0 (%)', 'out1_noc|out1'), ('AvgErr (px)', 'mae_noc|mae'), ('RMSE (px)', 'rmse_noc|rmse')],
+    'scared': [('>1px (%)', 'out1'), ('>2px (%)', 'out2'), ('>3px (%)', 'out3'),
+               ('Disparity MAE (px)', 'mae'), ('Depth MAE (mm)', 'depth_mae')],
+    'servct': [('>3px Noc (%)', 'out3_noc'), ('>3px All (%)', 'out3'),
+               ('Depth RMSE Noc (mm)', 'depth_rmse_noc'), ('Depth RMSE All (mm)', 'depth_rmse'),
+               ('Disp. RMSE Noc (px)', 'rmse_noc'), ('Disp. RMSE All (px)', 'rmse')],
+    'kitti2012': [('3px Out Noc (%)', 'out3_noc'), ('3px Out All (%)', 'out3'),
+                  ('5px Out Noc (%)', 'out5_noc'), ('5px Out All (%)', 'out5')],
+    'eth3d': [('Bad 4.0 (%)', 'out4_noc|out4'), ('Bad 1.0 (%)', 'out1_noc|out1'),
+              ('AvgErr (px)', 'mae_noc|mae'), ('RMSE (px)', 'rmse_noc|rmse')],
     'synthetic': _COMMON + [('Depth MAE (mm)', 'depth_mae')],
     'middlebury': _COMMON, 'sceneflow': _COMMON,
 }
 
+# %% ../nbs/11_metrics.ipynb #35d62960
 def table_columns(dataset: str, summary: dict | None = None) -> list[tuple[str, str]]:
-    "The (title, key) columns of `dataset`'s table (+ density); 'a|b' keys resolved against `summary`."
+    ("The (title, key) columns of `dataset`'s table (+ density); 'a|b' keys resolved against "
+     "`summary`.")
     cols = TABLES.get(dataset, _COMMON) + [('Density (%)', 'density')]
     res = []
     for title, key in cols:
         alts = key.split('|')
-        k = next((a for a in alts if summary is None or (a in summary and summary[a]['n'])), alts[-1])
-        if summary is not None and k not in summary: continue   # e.g. no calibration -> no depth column
+        k = next((a for a in alts if summary is None or (a in summary and summary[a]['n'])),
+                 alts[-1])
+        # e.g. no calibration -> no depth column
+        if summary is not None and k not in summary: continue
         res.append((title, k))
     return res
 
+# %% ../nbs/11_metrics.ipynb #edf9c7fd
 def format_table(results: dict, dataset: str, std: bool = True, digits: int = 2) -> str:
-    "A plain-text table: one row per method of `results` ({method: summary}), the columns of `dataset`."
+    ("A plain-text table: one row per method of `results` ({method: summary}), the columns of "
+     "`dataset`.")
     first = next(iter(results.values()))
     cols = table_columns(dataset, first)
-    fmt = lambda s: 'n/a' if not s['n'] or not math.isfinite(s['mean']) else (f"{s['mean']:.{digits}f} ± {s['std']:.{digits}f}" if std else f"{s['mean']:.{digits}f}")
+    fmt = lambda s: ('n/a' if not s['n'] or not math.isfinite(s['mean'])
+                     else (f"{s['mean']:.{digits}f} ± {s['std']:.{digits}f}" if std
+                           else f"{s['mean']:.{digits}f}"))
     cells = [['Method'] + [t for t, _ in cols]]
     cells += [[m] + [fmt(s[k]) if k in s else 'n/a' for _, k in cols] for m, s in results.items()]
     w = [max(len(r[i]) for r in cells) for i in range(len(cells[0]))]
-    lines = ['  '.join(c.rjust(w[i]) if i else c.ljust(w[i]) for i, c in enumerate(r)) for r in cells]
+    lines = ['  '.join(c.rjust(w[i]) if i else c.ljust(w[i]) for i, c in enumerate(r))
+             for r in cells]
     return '\n'.join([lines[0], '-' * len(lines[0])] + lines[1:])
 
 # %% ../nbs/11_metrics.ipynb #51838804
@@ -143,22 +174,29 @@ ERROR_EDGES = (0.5, 1.0, 2.0, 3.0, 5.0, 8.0)               # px; 7 bins: [0,.5) 
 ERROR_COLORS = np.array([[49, 54, 149], [69, 117, 180], [116, 173, 209], [171, 217, 233],
                          [253, 174, 97], [215, 48, 39], [120, 0, 20]], np.uint8)
 
+# %% ../nbs/11_metrics.ipynb #102d8fe2
 def colorize_error(err, valid=None, edges=ERROR_EDGES, colors=ERROR_COLORS) -> np.ndarray:
-    "Absolute error [H,W] (px) -> uint8 RGB [H,W,3] on a discrete scale; no GT black, holes (NaN) white."
+    ("Absolute error [H,W] (px) -> uint8 RGB [H,W,3] on a discrete scale; no GT black, holes (NaN) "
+     "white.")
     e = to_numpy(err)
     rgb = colors[np.digitize(np.nan_to_num(e, nan=0.0), edges)]
     rgb[~np.isfinite(e)] = 255
     if valid is not None: rgb[~to_numpy(valid, bool)] = 0
     return rgb
 
+# %% ../nbs/11_metrics.ipynb #4eb710e6
 def error_legend(ax, edges=ERROR_EDGES, colors=ERROR_COLORS):
-    "Draw the discrete error scale as a legend on `ax`: under an image panel, above axes that show ticks."
+    ("Draw the discrete error scale as a legend on `ax`: under an image panel, above axes that "
+     "show ticks.")
     from matplotlib.patches import Patch
     y = 1.02 if ax.axison else -0.25                              # never over the x tick labels
-    lab = [f'< {edges[0]:g}'] + [f'{a:g}-{b:g}' for a, b in zip(edges[:-1], edges[1:])] + [f'> {edges[-1]:g} px']
-    ax.legend(handles=[Patch(color=c / 255, label=l) for c, l in zip(colors, lab)], loc='lower left',
-              fontsize=6, ncol=len(lab), frameon=False, bbox_to_anchor=(0, y), handlelength=1)
+    lab = ([f'< {edges[0]:g}'] + [f'{a:g}-{b:g}' for a, b in zip(edges[:-1], edges[1:])]
+           + [f'> {edges[-1]:g} px'])
+    ax.legend(handles=[Patch(color=c / 255, label=l) for c, l in zip(colors, lab)],
+              loc='lower left', fontsize=6, ncol=len(lab), frameon=False, bbox_to_anchor=(0, y),
+              handlelength=1)
 
+# %% ../nbs/11_metrics.ipynb #745a678b
 def colorize_disparity(disp, vmax=None, vmin=0.0, cmap='magma') -> np.ndarray:
     "Disparity [H,W] -> uint8 RGB [H,W,3] (bright = near); NaN holes black."
     import matplotlib
@@ -170,6 +208,7 @@ def colorize_disparity(disp, vmax=None, vmin=0.0, cmap='magma') -> np.ndarray:
     rgb[~fin] = 0
     return rgb
 
+# %% ../nbs/11_metrics.ipynb #2735fc23
 def colorize_confidence(conf) -> np.ndarray:
     "Confidence [H,W] in [0,1] -> uint8 grey RGB [H,W,3] (dark = low confidence, as in Fig. 9)."
     k = np.clip(np.nan_to_num(to_numpy(conf)), 0, 1)

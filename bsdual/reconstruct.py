@@ -19,52 +19,67 @@ def depth_to_disp(depth, f: float, baseline: float, doffs: float = 0.0) -> np.nd
     "Disparity d = f·B/Z - doffs; NaN where Z <= 0 or Z is not finite."
     z = to_numpy(depth)
     with np.errstate(divide='ignore', invalid='ignore'):
-        return np.where(np.isfinite(z) & (z > 0), f * baseline / np.where(z > 0, z, 1.0) - doffs, np.nan)
+        return np.where(np.isfinite(z) & (z > 0), f * baseline / np.where(z > 0, z, 1.0) - doffs,
+                        np.nan)
 
 # %% ../nbs/13_reconstruction.ipynb #939337bc
 def q_matrix(f: float, baseline: float, cx: float, cy: float, doffs: float = 0.0) -> np.ndarray:
-    "OpenCV's disparity-to-depth matrix Q [4,4] for a rectified pair (Z = f·B/(d + doffs)), as numpy."
-    return stereo_Q(f, baseline, cx, cy, doffs).numpy()      # one builder for the whole package (01_data)
+    ("OpenCV's disparity-to-depth matrix Q [4,4] for a rectified pair (Z = f·B/(d + doffs)), as "
+     "numpy.")
+    # one builder for the whole package (01_data)
+    return stereo_Q(f, baseline, cx, cy, doffs).numpy()
 
 # %% ../nbs/13_reconstruction.ipynb #5f307409
-def point_cloud(disp, image=None, Q=None, f=None, baseline=None, cx=None, cy=None, doffs: float = 0.0,
-                valid=None, max_depth: float | None = None):
-    "Disparity [H,W] (+ image [3,H,W] or HxWx3) -> (xyz float32 [N,3], rgb uint8 [N,3]) of the valid pixels."
+def point_cloud(disp, image=None, Q=None, f=None, baseline=None, cx=None, cy=None,
+                doffs: float = 0.0, valid=None, max_depth: float | None = None):
+    ("Disparity [H,W] (+ image [3,H,W] or HxWx3) -> (xyz float32 [N,3], rgb uint8 [N,3]) of the "
+     "valid pixels.")
     d = to_numpy(disp, np.float32)
-    if d.ndim != 2: raise ValueError(f'point_cloud: disparity must be [H, W], got shape {d.shape}')
+    if d.ndim != 2:
+        raise ValueError(f'point_cloud: disparity must be [H, W], got shape {d.shape}')
     h, w = d.shape
     if Q is None:
         if f is None or baseline is None: raise ValueError('point_cloud: give Q, or f and baseline')
-        Q = q_matrix(f, baseline, (w - 1) / 2 if cx is None else cx, (h - 1) / 2 if cy is None else cy, doffs)
+        Q = q_matrix(f, baseline, (w - 1) / 2 if cx is None else cx,
+                     (h - 1) / 2 if cy is None else cy, doffs)
     Q = to_numpy(Q, np.float64)
     if Q.shape != (4, 4): raise ValueError(f'point_cloud: Q must be 4x4, got {Q.shape}')
     xyz = cv2.reprojectImageTo3D(np.nan_to_num(d, nan=-1e6), Q)    # [H, W, 3]
-    keep = np.isfinite(d) & np.isfinite(xyz).all(-1) & (xyz[..., 2] > 0)   # d + doffs <= 0 gives Z <= 0
+    # d + doffs <= 0 gives Z <= 0
+    keep = np.isfinite(d) & np.isfinite(xyz).all(-1) & (xyz[..., 2] > 0)
     if valid is not None: keep &= to_numpy(valid, bool)
     if max_depth is not None: keep &= xyz[..., 2] <= max_depth
     if image is None: rgb = np.full((h, w, 3), 200, np.uint8)
     else:
-        im = image.detach().cpu().numpy().transpose(1, 2, 0) if hasattr(image, 'detach') else np.asarray(image)
+        im = (image.detach().cpu().numpy().transpose(1, 2, 0) if hasattr(image, 'detach')
+              else np.asarray(image))
         if im.ndim == 2: im = np.repeat(im[..., None], 3, -1)
-        if im.shape[:2] != (h, w): raise ValueError(f'point_cloud: image {im.shape[:2]} and disparity {(h, w)} differ in size')
+        if im.shape[:2] != (h, w):
+            raise ValueError(f'point_cloud: image {im.shape[:2]} and disparity {(h, w)} '
+                             f'differ in size')
         rgb = im if im.dtype == np.uint8 else (np.clip(im, 0, 1) * 255 + 0.5).astype(np.uint8)
     return xyz[keep].astype(np.float32), np.ascontiguousarray(rgb[keep][:, :3])
 
-# %% ../nbs/13_reconstruction.ipynb #6c20f796
+# %% ../nbs/13_reconstruction.ipynb #dd0ee5b9
 def write_ply(path, xyz, rgb=None) -> Path:
     "Write points `xyz` [N,3] with colours `rgb` [N,3] uint8 (default grey) as an ASCII PLY file."
     xyz = to_numpy(xyz, np.float32).reshape(-1, 3)
     rgb = np.full((len(xyz), 3), 200, np.uint8) if rgb is None else np.asarray(rgb).reshape(-1, 3)
-    if len(rgb) != len(xyz): raise ValueError(f'write_ply: {len(xyz)} points but {len(rgb)} colours')
+    if len(rgb) != len(xyz):
+        raise ValueError(f'write_ply: {len(xyz)} points but {len(rgb)} colours')
     path = Path(path); path.parent.mkdir(parents=True, exist_ok=True)
-    head = ['ply', 'format ascii 1.0', f'element vertex {len(xyz)}', 'property float x', 'property float y',
-            'property float z', 'property uchar red', 'property uchar green', 'property uchar blue', 'end_header']
+    head = ['ply', 'format ascii 1.0', f'element vertex {len(xyz)}', 'property float x',
+            'property float y', 'property float z', 'property uchar red', 'property uchar green',
+            'property uchar blue', 'end_header']
     with open(path, 'w') as fh:
         fh.write('\n'.join(head) + '\n')
         if len(xyz):
-            np.savetxt(fh, np.hstack([xyz.astype(np.float64), rgb.astype(np.uint8).astype(np.float64)]), fmt='%.7g %.7g %.7g %d %d %d')
+            np.savetxt(fh, np.hstack([xyz.astype(np.float64),
+                                      rgb.astype(np.uint8).astype(np.float64)]),
+                       fmt='%.7g %.7g %.7g %d %d %d')
     return path
 
+# %% ../nbs/13_reconstruction.ipynb #6c20f796
 def read_ply(path):
     "Read an ASCII PLY written by `write_ply`: (xyz float32 [N,3], rgb uint8 [N,3] or None)."
     path = Path(path)
@@ -78,7 +93,8 @@ def read_ply(path):
             elif t[:2] == ['element', 'vertex']: n = int(t[2])
             elif t[0] == 'property': props.append(t[-1])
             elif t[0] == 'end_header': break
-        if fmt != 'ascii': raise ValueError(f'{path}: only ASCII PLY is supported, got format {fmt}')
+        if fmt != 'ascii':
+            raise ValueError(f'{path}: only ASCII PLY is supported, got format {fmt}')
         a = np.loadtxt(fh, ndmin=2, max_rows=n) if n else np.zeros((0, len(props)))
     col = {p: i for i, p in enumerate(props)}
     xyz = a[:, [col['x'], col['y'], col['z']]].astype(np.float32)
@@ -86,22 +102,26 @@ def read_ply(path):
     return xyz, rgb
 
 # %% ../nbs/13_reconstruction.ipynb #c89798f7
-def calibration(sample: dict, f: float | None = None, baseline: float | None = None) -> dict | None:
+def calibration(sample: dict, f: float | None = None,
+                baseline: float | None = None) -> dict | None:
     "The calibration of a sample dict ({f, baseline, doffs, Q}), or None when it has none."
     f = sample.get('f', f); baseline = sample.get('baseline', baseline)
     if f is None or baseline is None: return None
     h, w = sample['left'].shape[-2:]
     doffs = float(sample.get('doffs', 0.0) or 0.0)
     Q = sample.get('Q')
-    Q = to_numpy(Q) if Q is not None else q_matrix(float(f), float(baseline), (w - 1) / 2, (h - 1) / 2, doffs)
+    Q = (to_numpy(Q) if Q is not None
+         else q_matrix(float(f), float(baseline), (w - 1) / 2, (h - 1) / 2, doffs))
     return {'f': float(f), 'baseline': float(baseline), 'doffs': doffs, 'Q': Q}
 
 # %% ../nbs/13_reconstruction.ipynb #4b3c65a1
-def render_point_cloud(ax, xyz, rgb=None, max_points: int = 6000, elev: float = -150, azim: float = -60, seed: int = 0, s: float = 1.5):
+def render_point_cloud(ax, xyz, rgb=None, max_points: int = 6000, elev: float = -150,
+                       azim: float = -60, seed: int = 0, s: float = 1.5):
     "Draw the cloud `xyz` [N,3] (colours `rgb` [N,3] uint8) on the 3D matplotlib axes `ax`."
     xyz = np.asarray(xyz)
     if len(xyz) > max_points:
-        idx = np.random.default_rng(seed).choice(len(xyz), max_points, replace=False); xyz = xyz[idx]
+        idx = np.random.default_rng(seed).choice(len(xyz), max_points, replace=False)
+        xyz = xyz[idx]
         rgb = None if rgb is None else np.asarray(rgb)[idx]
     c = 'grey' if rgb is None else np.asarray(rgb) / 255.0
     ax.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], c=c, s=s, depthshade=False, linewidths=0)
@@ -109,15 +129,19 @@ def render_point_cloud(ax, xyz, rgb=None, max_points: int = 6000, elev: float = 
     ax.set_xlabel('X'); ax.set_ylabel('Y'); ax.set_zlabel('Z (depth)')
     return ax
 
+# %% ../nbs/13_reconstruction.ipynb #196306f0
 def show_reconstruction(clouds: dict, figsize=(11, 4), **kw):
-    "A figure with one 3D view per entry of `clouds` ({title: (xyz, rgb)}), sharing the axis limits."
+    ("A figure with one 3D view per entry of `clouds` ({title: (xyz, rgb)}), sharing the axis "
+     "limits.")
     import matplotlib.pyplot as plt
     fig = plt.figure(figsize=figsize)
-    allp = np.concatenate([c[0] for c in clouds.values() if len(c[0])]) if any(len(c[0]) for c in clouds.values()) else np.zeros((1, 3))
+    allp = (np.concatenate([c[0] for c in clouds.values() if len(c[0])])
+            if any(len(c[0]) for c in clouds.values()) else np.zeros((1, 3)))
     lo, hi = np.percentile(allp, 1, 0), np.percentile(allp, 99, 0)
     for i, (title, (xyz, rgb)) in enumerate(clouds.items()):
         ax = fig.add_subplot(1, len(clouds), i + 1, projection='3d')
         render_point_cloud(ax, xyz, rgb, **kw)
-        ax.set_xlim(lo[0], hi[0]); ax.set_ylim(lo[1], hi[1]); ax.set_zlim(lo[2], hi[2]); ax.set_title(title)
+        ax.set_xlim(lo[0], hi[0]); ax.set_ylim(lo[1], hi[1]); ax.set_zlim(lo[2], hi[2])
+        ax.set_title(title)
     fig.tight_layout()
     return fig

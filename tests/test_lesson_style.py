@@ -22,7 +22,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 CHECKED = ['03_features', '04_cost_volume', '05_denet', '06_confnet', '07_unimodal', '08_losses',
-           '09_dual']
+           '09_dual', '11_metrics', '12_baselines', '13_reconstruction', '01_data', '02_datasets']
 MAX_LINES, MAX_COLS = 40, 100
 _DIRECTIVE = re.compile(r'^\s*#\|\s*([\w-]+)')
 _HIDDEN_EXPORT = ('export', 'exporti')
