@@ -109,6 +109,8 @@ d = { 'settings': {'branch': 'main', 'doc_baseurl': '/', 'doc_host': '', 'git_ur
                               'bsdual.claim.study_config': ('claim.html#study_config', 'bsdual/claim.py'),
                               'bsdual.claim.teacher_quality': ('claim.html#teacher_quality', 'bsdual/claim.py'),
                               'bsdual.claim.teacher_table': ('claim.html#teacher_table', 'bsdual/claim.py'),
+                              'bsdual.claim.threshold_sentence': ('claim.html#threshold_sentence', 'bsdual/claim.py'),
+                              'bsdual.claim.threshold_split': ('claim.html#threshold_split', 'bsdual/claim.py'),
                               'bsdual.claim.write_results': ('claim.html#write_results', 'bsdual/claim.py')},
             'bsdual.cli': { 'bsdual.cli._usage': ('cli.html#_usage', 'bsdual/cli.py'),
                             'bsdual.cli.main': ('cli.html#main', 'bsdual/cli.py'),

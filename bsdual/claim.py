@@ -19,8 +19,9 @@ __all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'LATER_KEYS', 'N_BINS', 'EN
            'sign_flip_test', 'bootstrap_ci', 'holm', 'spearman', 'pick_metrics', 'ece', 'seed_endpoints', 'decide',
            'compare', 'collect', 'claim_table', 'pick_table', 'teacher_table', 'diagnostics_table', 'findings',
            'claim_sentence', 'reliability_figure', 'results_markdown', 'readme_summary', 'collect_round2',
-           'round2_table', 'round2_sentence', 'round2_replication', 'round2_teachers', 'round2_not_run',
-           'round2_markdown', 'write_results', 'load_results', 'report_markdown', 'claim_parser', 'claim_main']
+           'round2_table', 'round2_sentence', 'round2_replication', 'round2_teachers', 'threshold_split',
+           'threshold_sentence', 'round2_not_run', 'round2_markdown', 'write_results', 'load_results',
+           'report_markdown', 'claim_parser', 'claim_main']
 
 # %% ../nbs/95_claim.ipynb #a2c15ae4
 ARMS = {
@@ -256,9 +257,9 @@ def seed_endpoints(arm: dict) -> dict:
             'oracle_mae': m(lambda r: r['mae_oracle']), 'mae_a': m(lambda r: r['mae_a']),
             'mae_b': m(lambda r: r['mae_b'])}
 
-def decide(mean: float, p_holm: float, alpha: float = 0.05) -> str:
-    "The pre-registered decision for dual - control: beats, loses to, or no detectable difference."
-    if p_holm < alpha: return 'dual better' if mean < 0 else 'dual worse'
+def decide(mean: float, p_holm: float, alpha: float = 0.05, ref: str = 'dual') -> str:
+    "The pre-registered decision for ref - control: beats, loses to, or no detectable difference."
+    if p_holm < alpha: return f'{ref} better' if mean < 0 else f'{ref} worse'
     return 'no detectable difference'
 
 def compare(per_seed: dict, arms, endpoint: str, ref: str = REFERENCE) -> dict:
@@ -272,7 +273,7 @@ def compare(per_seed: dict, arms, endpoint: str, ref: str = REFERENCE) -> dict:
     adj = holm({a: out[a]['p'] for a in arms})
     for a in arms:
         out[a]['p_holm'] = adj[a]
-        out[a]['decision'] = decide(out[a]['mean'], adj[a])
+        out[a]['decision'] = decide(out[a]['mean'], adj[a], ref=ref)
     return out
 
 def collect(runs, regime: str) -> dict:
@@ -530,6 +531,10 @@ def _point(sc, seeds, arms, ref) -> dict:
     pt['seconds'] = {s: sc[s]['seconds'] for s in seeds}
     pt['config'] = {a: sc[seeds[0]]['arms'][a]['config'] for a in need}
     pt['teachers'] = {s: {a: sc[s]['arms'][a].get('teachers') for a in need} for s in seeds}
+    pt['reliability'] = {a: {b: {k: np.sum([sc[s]['arms'][a]['reliability'][b][k] for s in seeds],
+                                           0).tolist() for k in ('count', 'correct', 'k_sum')}
+                             for b in 'ab'} for a in ('warmup', *need)
+                         if all(sc[s]['arms'][a].get('reliability') for s in seeds)}
     return pt
 
 def _family(runs, regime, seeds, name) -> dict:
@@ -555,7 +560,8 @@ def _family(runs, regime, seeds, name) -> dict:
                for v in values for a in arms}
         adj = holm(raw)
         tests[e] = {v: {a: {**ptests[v][e][a], 'p_holm': adj.get(f'{v}|{a}'),
-                            'decision': (decide(ptests[v][e][a]['mean'], adj[f'{v}|{a}'])
+                            'decision': (decide(ptests[v][e][a]['mean'], adj[f'{v}|{a}'],
+                                                ref=ref)
                                          if f'{v}|{a}' in adj else 'outside the family')}
                         for a in arms} for v in ptests}
     order = sorted(points, key=lambda x: (x == 'None', float(x) if x != 'None' else 0))
@@ -570,7 +576,8 @@ def collect_round2(runs, regime: str = 'in_domain', seeds=tuple(str(s) for s in 
             'primary': PRIMARY, 'families': fam}
 
 # %% ../nbs/95_claim.ipynb #eef97174
-_POINT = {'semi_epochs': '{} semi epochs', 'synth_labelled': '{} labelled pairs', None: 'the preset'}
+_POINT = {'semi_epochs': '{} semi epochs', 'synth_labelled': '{} labelled pairs',
+          None: "the preset's schedule"}
 
 def _mean_sd(per, arm, e=PRIMARY) -> str:
     "mean ± sd over seeds of endpoint e of arm in a per-seed dict."
@@ -609,7 +616,8 @@ def round2_sentence(name: str, fam: dict) -> str:
             c = t[v][a]
             p = (f"p {_pv(c['p'])}, outside the family" if c['p_holm'] is None else
                  f"Holm p {_pv(c['p_holm'])}: {c['decision']}")
-            parts.append(f"{where}: {ref} - {a} {c['mean']:+.3f} px (95 % CI [{c['ci'][0]:+.3f}, "
+            lead = '' if fam['key'] is None else f'{where}: '
+            parts.append(f"{lead}{ref} - {a} {c['mean']:+.3f} px (95 % CI [{c['ci'][0]:+.3f}, "
                          f"{c['ci'][1]:+.3f}], {ref} better in {c['better_in']} of {len(c['diffs'])} "
                          f"seeds, {p})")
     return f"**{ROUND2_LABELS[name]}.** " + ('; '.join(parts) if parts else 'not run') + '.'
@@ -641,6 +649,24 @@ def round2_teachers(fam: dict) -> str:
                          f"{_f(m('out3'), 2)} | {_f(m('confident_wrong'), 2)} |")
     return '\n'.join(lines) if len(lines) > 2 else ''
 
+def threshold_split(rel: dict, omega: float = 0.8) -> dict:
+    "From a pooled reliability table (both branches): share of pixels with K >= omega, their error."
+    n, c = (np.add(*[np.asarray(rel[b][k], np.float64) for b in 'ab']) for k in ('count', 'correct'))
+    hi = np.arange(len(n)) >= round(omega * len(n))                # the bins at and above omega
+    wrong = lambda m: 100 * (1 - c[m].sum() / n[m].sum()) if n[m].sum() else math.nan
+    return {'kept': 100 * float(n[hi].sum() / n.sum()), 'wrong_kept': float(wrong(hi)),
+            'wrong_dropped': float(wrong(~hi))}
+
+def threshold_sentence(res: dict) -> str:
+    "What Omega = 0.8 keeps of the warm-up model's test pixels (the teachers at the semi stage's start)."
+    pt = res['families']['threshold']['points'].get('None', {})
+    if not pt.get('run') or 'warmup' not in pt.get('reliability', {}): return ''
+    t = threshold_split(pt['reliability']['warmup'])
+    return (f"At the start of the semi stage (the warm-up model, {len(res['seeds'])} seeds, both "
+            f"branches, test pixels) $K \\ge 0.8$ holds on {t['kept']:.0f} % of the pixels; "
+            f"{t['wrong_kept']:.1f} % of those are wrong by more than 3 px, against "
+            f"{t['wrong_dropped']:.1f} % of the pixels the threshold drops.")
+
 def round2_not_run(res: dict) -> list:
     "The registered round-2 points that have not finished with every seed: [(family, point, done)]."
     return [(n, v, p['seeds_done']) for n, f in res['families'].items()
@@ -657,6 +683,7 @@ def round2_markdown(res: dict) -> str:
                 f'Secondary, {ENDPOINTS["branch_out3"]}:', '', round2_table(fam, 'branch_out3'), '']
         t = round2_teachers(fam)
         if t: out += ['The final branches as teachers, on the unlabelled pairs (hidden GT):', '', t, '']
+        if name == 'threshold' and threshold_sentence(res): out += [threshold_sentence(res), '']
     cmds = sorted({c for f in res['families'].values() for p in f['points'].values()
                    for c in p.get('commands', [])})
     commits = sorted({c for f in res['families'].values() for p in f['points'].values()
