@@ -14,14 +14,14 @@ from .metrics import disparity_metrics
 
 # %% auto #0
 __all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'LATER_KEYS', 'N_BINS', 'ENDPOINTS', 'PRIMARY', 'REFERENCE', 'FAMILIES',
-           'ARM_LABELS', 'REGIME_LABELS', 'ROUND2', 'ROUND2_LABELS', 'study_config', 'reliability', 'score_model',
-           'teacher_quality', 'gradient_norms', 'diagnose_seed', 'code_commit', 'command_line', 'point_dir', 'run_seed',
-           'sign_flip_test', 'bootstrap_ci', 'holm', 'spearman', 'pick_metrics', 'ece', 'seed_endpoints', 'decide',
-           'compare', 'collect', 'claim_table', 'pick_table', 'teacher_table', 'diagnostics_table', 'findings',
-           'claim_sentence', 'reliability_figure', 'results_markdown', 'readme_summary', 'collect_round2',
-           'round2_table', 'round2_sentence', 'round2_replication', 'round2_teachers', 'threshold_split',
-           'threshold_sentence', 'round2_not_run', 'round2_markdown', 'write_results', 'load_results',
-           'report_markdown', 'claim_parser', 'claim_main']
+           'ARM_LABELS', 'REGIME_LABELS', 'ROUND2', 'ROUND2_LABELS', 'ROUND2_SEEDS', 'study_config', 'reliability',
+           'score_model', 'teacher_quality', 'gradient_norms', 'diagnose_seed', 'code_commit', 'command_line',
+           'point_dir', 'run_seed', 'sign_flip_test', 'bootstrap_ci', 'holm', 'spearman', 'pick_metrics', 'ece',
+           'seed_endpoints', 'decide', 'compare', 'collect', 'claim_table', 'pick_table', 'teacher_table',
+           'diagnostics_table', 'findings', 'claim_sentence', 'reliability_figure', 'results_markdown',
+           'readme_summary', 'collect_round2', 'round2_table', 'round2_sentence', 'round2_replication',
+           'round2_teachers', 'threshold_split', 'threshold_sentence', 'round2_not_run', 'round2_markdown',
+           'write_results', 'load_results', 'report_markdown', 'claim_parser', 'claim_main']
 
 # %% ../nbs/95_claim.ipynb #a2c15ae4
 ARMS = {
@@ -568,7 +568,9 @@ def _family(runs, regime, seeds, name) -> dict:
     return {'key': key, 'arms': list(arms), 'ref': ref, 'points': {v: points[v] for v in order},
             'tests': tests, 'n_seeds': len(seeds)}
 
-def collect_round2(runs, regime: str = 'in_domain', seeds=tuple(str(s) for s in range(8))) -> dict:
+ROUND2_SEEDS = tuple(str(s) for s in range(8))          # the registered seeds 0-7
+
+def collect_round2(runs, regime: str = 'in_domain', seeds=ROUND2_SEEDS) -> dict:
     "Round 2 of `regime` (lesson 15's registration, seeds 0-7) from the scores in `runs`."
     seeds = [str(s) for s in seeds]
     fam = {n: _family(runs, regime, seeds, n) for n in ROUND2}
