@@ -69,6 +69,7 @@ d = { 'settings': {'branch': 'main', 'doc_baseurl': '/', 'doc_host': '', 'git_ur
                               'bsdual.claim._round1_done': ('claim.html#_round1_done', 'bsdual/claim.py'),
                               'bsdual.claim._round2_scores': ('claim.html#_round2_scores', 'bsdual/claim.py'),
                               'bsdual.claim._round2_started': ('claim.html#_round2_started', 'bsdual/claim.py'),
+                              'bsdual.claim._teacher_cells': ('claim.html#_teacher_cells', 'bsdual/claim.py'),
                               'bsdual.claim.bootstrap_ci': ('claim.html#bootstrap_ci', 'bsdual/claim.py'),
                               'bsdual.claim.claim_main': ('claim.html#claim_main', 'bsdual/claim.py'),
                               'bsdual.claim.claim_parser': ('claim.html#claim_parser', 'bsdual/claim.py'),

@@ -358,16 +358,20 @@ def pick_table(res: dict) -> str:
             f'{e[0]:.3f} / {e[1]:.3f}']) + ' |')
     return '\n'.join(lines)
 
+_TEACHER_HEAD = ['MAE on the unlabelled (px)', '>3 px (%)', 'wrong by >3 px with K > 0.5 (%)']
+
+def _teacher_cells(ts: list) -> str:
+    "The teacher columns of a table row: means over the seeds `ts` and both branches."
+    m = lambda k: float(np.mean([t[b][k] for t in ts for b in 'ab']))
+    return f"{_f(m('mae'))} | {_f(m('out3'), 2)} | {_f(m('confident_wrong'), 2)}"
+
 def teacher_table(res: dict) -> str:
     "Per arm, mean over seeds and branches: the final model on the unlabelled pairs (hidden GT)."
-    head = ['arm', 'MAE on the unlabelled (px)', '>3 px (%)', 'wrong by >3 px with K > 0.5 (%)']
+    head = ['arm', *_TEACHER_HEAD]
     lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     for a in res['arms']:
         ts = [res['teachers'][s][a] for s in res['seeds'] if res['teachers'][s][a]]
-        if not ts: continue
-        m = lambda k: float(np.mean([t[b][k] for t in ts for b in 'ab']))
-        lines.append(f"| {ARM_LABELS.get(a, a)} | {_f(m('mae'))} | {_f(m('out3'), 2)} | "
-                     f"{_f(m('confident_wrong'), 2)} |")
+        if ts: lines.append(f"| {ARM_LABELS.get(a, a)} | {_teacher_cells(ts)} |")
     return '\n'.join(lines)
 
 def diagnostics_table(res: dict) -> str:
@@ -639,16 +643,13 @@ def round2_replication(res: dict) -> str:
 
 def round2_teachers(fam: dict) -> str:
     "Per point and arm, means over seeds and branches: the final model on the unlabelled pairs."
-    head = ['point', 'arm', 'MAE on the unlabelled (px)', '>3 px (%)',
-            'wrong by >3 px with K > 0.5 (%)']
+    head = ['point', 'arm', *_TEACHER_HEAD]
     lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     for v, pt in fam['points'].items():
         for a in (*fam['arms'], fam['ref']):
             ts = [t[a] for t in (pt.get('teachers') or {}).values() if t.get(a)]
-            if not ts: continue
-            m = lambda k: float(np.mean([t[b][k] for t in ts for b in 'ab']))
-            lines.append(f"| {_POINT[fam['key']].format(v)} | {ARM_LABELS[a]} | {_f(m('mae'))} | "
-                         f"{_f(m('out3'), 2)} | {_f(m('confident_wrong'), 2)} |")
+            if ts: lines.append(f"| {_POINT[fam['key']].format(v)} | {ARM_LABELS[a]} | "
+                                f"{_teacher_cells(ts)} |")
     return '\n'.join(lines) if len(lines) > 2 else ''
 
 def threshold_split(rel: dict, omega: float = 0.8) -> dict:
