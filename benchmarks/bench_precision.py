@@ -70,8 +70,9 @@ def _pad(s):
 
 def _head(c, S, H, W, up, soft, reg):
     "C, P, D of a low-res cost with the upsampling, the softmax and the soft-argmin in the given dtypes."
-    from bsdual.denet import upsample_cost, disparity_regression
-    C = upsample_cost(c.to(up), S, H, W)                       # interpolation matrices in c's dtype
+    from bsdual.denet import disparity_regression
+    from bsdual.fast import matrix_upsample_cost               # the upsampling training runs
+    C = matrix_upsample_cost(c.to(up), S, H, W)                # interpolation matrices in c's dtype
     P = torch.softmax(-C.to(soft), 1)
     return C, P, disparity_regression(P.to(reg)).float()
 

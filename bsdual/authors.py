@@ -11,9 +11,9 @@ from torch import nn
 import torch.nn.functional as F
 from .config import Config, ConfigError, load_preset
 from .features import ConvBN, Compress, init_weights
-from .cost_volume import gwc_volume, concat_volume
+from .cost_volume import concat_volume
 from .denet import conv_bn3d, deconv_bn3d, CostHead
-from .fast import bn_act, recompute_activations, detached_cost
+from .fast import bn_act, recompute_activations, detached_cost, band_gwc_volume
 from .fast import fused_head_outputs as head_outputs
 from .data import unpad
 from .predict import CheckpointError, ARCH_KEYS
@@ -36,6 +36,7 @@ def conv_bn2d(cin: int, cout: int, k: int = 3, stride: int = 1, dilation: int = 
     if relu: layers.append(nn.ReLU(inplace=True))
     return ConvBN(*layers)
 
+# %% ../nbs/17_authors.ipynb #74efb62c
 class PlainBlock(nn.Module):
     "Their residual block: conv+BN+ReLU, conv+BN, plus the shortcut, and no ReLU after the sum."
     def __init__(self, cin: int, cout: int, stride: int = 1, dilation: int = 1):
@@ -49,6 +50,7 @@ class PlainBlock(nn.Module):
         # BN(conv(h)) + shortcut, no ReLU: [B, cout, H/stride, W/stride]
         return self.body[1](self.body[0](x), skip=self.short(x), relu=False)
 
+# %% ../nbs/17_authors.ipynb #fd8abc6f
 class ReleaseFeatures(nn.Module):
     "Their feature extractor: image [B,3,H,W] -> F = stages 2-4 concatenated [B, 320, H/4, W/4]."
     def __init__(self, stage_channels=(32, 64, 128, 128), stage_blocks=(3, 16, 3, 3)):
@@ -122,6 +124,7 @@ def check_release_config(cfg: Config):
             raise ConfigError(f'preset {cfg.name}: {k}={getattr(cfg, k)}, but the released network '
                               f'has {k}={v}')
 
+# %% ../nbs/17_authors.ipynb #c7881165
 class ReleaseBranch(nn.Module):
     "One branch of the authors' release; `forward(left, right)` on [0,1] RGB -> bsdual head dicts."
     def __init__(self, cfg: Config):
@@ -161,24 +164,28 @@ class ReleaseBranch(nn.Module):
         with recompute_activations():                       # lean BN+ReLU in training (appendix 90)
             return self._forward(self.normalise(left), self.normalise(right))
 
-    def _forward(self, left, right):
-        H, W = left.shape[-2:]
-        fl, fr = self.features(left), self.features(right)  # [B, 320, H/4, W/4], one view at a time
-        gl, gr = self.compress(fl), self.compress(fr)       # [B, 12, H/4, W/4]
-        D = self.S // 4
-        v = torch.cat([gwc_volume(fl, fr, D, self.cfg.groups), concat_volume(gl, gr, D)], 1)
-        x = self.dres0(v)                                   # [B, 32, S/4, H/4, W/4]
-        x = self.dres1[1](self.dres1[0](x), skip=x, relu=False)   # + x, no ReLU after the sum
-        n = len(self.unets)
-        costs = [self.heads[0](x)] if self.training else []
-        for i, unet in enumerate(self.unets):
-            x = unet(x)
-            if self.training or i == n - 1: costs.append(self.heads[i + 1](x))  # [B,1,S/4,H/4,W/4]
-        heads = [head_outputs(-c, self.S, H, W) for c in costs]   # C = -c: P = softmax(+c), theirs
-        unet_heads = heads[1:] if self.training else heads
-        for u, h in zip(range(n - len(unet_heads) + 1, n + 1), unet_heads):
-            h['K'] = self.confnets[n - u](detached_cost(h['C']))   # their conf_est_net[n - u]
-        return heads
+# %% ../nbs/17_authors.ipynb #061deeb9
+def _release_forward(self: ReleaseBranch, left, right):
+    "The branch on normalised views [B,3,H,W]: the head dicts (`'K'` on the U-Net heads)."
+    H, W = left.shape[-2:]
+    fl, fr = self.features(left), self.features(right)  # [B, 320, H/4, W/4], one view at a time
+    gl, gr = self.compress(fl), self.compress(fr)       # [B, 12, H/4, W/4]
+    D = self.S // 4
+    v = torch.cat([band_gwc_volume(fl, fr, D, self.cfg.groups), concat_volume(gl, gr, D)], 1)
+    x = self.dres0(v)                                   # [B, 32, S/4, H/4, W/4]
+    x = self.dres1[1](self.dres1[0](x), skip=x, relu=False)   # + x, no ReLU after the sum
+    n = len(self.unets)
+    costs = [self.heads[0](x)] if self.training else []
+    for i, unet in enumerate(self.unets):
+        x = unet(x)
+        if self.training or i == n - 1: costs.append(self.heads[i + 1](x))  # [B,1,S/4,H/4,W/4]
+    heads = [head_outputs(-c, self.S, H, W) for c in costs]   # C = -c: P = softmax(+c), theirs
+    unet_heads = heads[1:] if self.training else heads
+    for u, h in zip(range(n - len(unet_heads) + 1, n + 1), unet_heads):
+        h['K'] = self.confnets[n - u](detached_cost(h['C']))   # their conf_est_net[n - u]
+    return heads
+
+ReleaseBranch._forward = _release_forward
 
 # %% ../nbs/17_authors.ipynb #a1700021
 def release_branch(cfg: Config, seed: int) -> ReleaseBranch:
@@ -187,6 +194,7 @@ def release_branch(cfg: Config, seed: int) -> ReleaseBranch:
         torch.manual_seed(seed)
         return ReleaseBranch(cfg)
 
+# %% ../nbs/17_authors.ipynb #a1700022
 class ReleaseDual(nn.Module):
     "The authors' two branches (their branch1 = `a`, branch2 = `b`), sharing no weights."
     def __init__(self, cfg: Config, seeds: tuple[int, int] = (1, 2)):
@@ -211,6 +219,7 @@ class ReleaseDual(nn.Module):
         "Their test protocol on both branches (`predict_pair`)."
         return predict_pair(self.branches, left, right)
 
+# %% ../nbs/17_authors.ipynb #1040e09c
 def build_model(kind: str, cfg: Config, seeds=(1, 2)) -> nn.Module:
     "An untrained release model of `kind` ('dual' or 'branch'): the hook of bsdual's registry."
     if kind == 'dual': return ReleaseDual(cfg, seeds)
@@ -218,7 +227,7 @@ def build_model(kind: str, cfg: Config, seeds=(1, 2)) -> nn.Module:
     raise CheckpointError(f"arch=release has no {kind!r} model: the authors released trained "
                           'dual-branch networks (train on from one: --init, stages warmup/semi)')
 
-# %% ../nbs/17_authors.ipynb #a1700022
+# %% ../nbs/17_authors.ipynb #2b1b3b8d
 def pad_top_right(x: torch.Tensor, m: int, fill) -> tuple[torch.Tensor, tuple]:
     "x [B,3,H,W] padded at the top and right to multiples of m with colour `fill` -> (x, pads)."
     B, c, H, W = x.shape
@@ -228,6 +237,7 @@ def pad_top_right(x: torch.Tensor, m: int, fill) -> tuple[torch.Tensor, tuple]:
     out[..., ph:, :W] = x
     return out, (0, pw, ph, 0)                              # (left, right, top, bottom): data.unpad
 
+# %% ../nbs/17_authors.ipynb #e60a33fc
 @torch.no_grad()
 def predict_pair(branches, left, right) -> dict:
     "Their test: pad top/right, run each branch, keep the larger SUM of K (ties: the first); crop."
@@ -281,6 +291,7 @@ def release_names(cfg: Config) -> dict[str, str]:
                       [('net.0', '0.0'), ('net.1', '0.1'), ('net.3', '1')])
     return t
 
+# %% ../nbs/17_authors.ipynb #d0224a02
 def their_key(key: str, names: dict) -> str:
     "Their name of one of our keys (its longest module path in `names`, the rest kept)."
     parts = key.split('.')
@@ -289,24 +300,28 @@ def their_key(key: str, names: dict) -> str:
         if p in names: return '.'.join([names[p], *parts[i:]])
     raise KeyError(f'no release name for {key!r}')
 
+# %% ../nbs/17_authors.ipynb #8fe0a6d2
 BRANCHES = {'a': 'branch1', 'b': 'branch2'}                # ours -> theirs
 
 def key_map(model: ReleaseDual) -> dict[str, str]:
-    "Every state-dict key of a `ReleaseDual` -> its key in their 'model' dict (under module.branchN.)."
+    ("Every state-dict key of a `ReleaseDual` -> its key in their 'model' dict "
+     "(under module.branchN.).")
     names = release_names(model.cfg)
     return {k: f'module.{BRANCHES[k[0]]}.' + their_key(k[2:], names) for k in model.state_dict()}
 
+# %% ../nbs/17_authors.ipynb #4dce7812
 def release_state_dict(model: ReleaseDual) -> dict:
     "Our model's weights under their names: what their test.py loads as torch.load(f)['model']."
     sd = model.state_dict()
     return {t: sd[k].detach().clone() for k, t in key_map(model).items()}
 
-# %% ../nbs/17_authors.ipynb #a1700033
+# %% ../nbs/17_authors.ipynb #926ad7dc
 REPO = 'HK-Shi/Bidirectional-SemiSupervised-Dual-branch-CNN'
 
 class ReleaseFormatError(CheckpointError):
     "A checkpoint in the authors' style that is not their dual-branch release."
 
+# %% ../nbs/17_authors.ipynb #a39114c3
 def _size(sd: dict, key: str, dim: int, what: str) -> int:
     "sd[key].shape[dim], or an error naming the missing key."
     if key not in sd: raise ReleaseFormatError(f'{what}: no {key!r} (not their GwcNet branch)')
@@ -329,6 +344,7 @@ def infer_arch(sd: dict, what: str) -> dict:
             'concat_channels': cc, 'groups': _size(sd, 'dres0.0.0.weight', 1, what) - 2 * cc,
             'channels_3d': _size(sd, 'dres0.0.0.weight', 0, what), 'n_unets': len(hourglasses)}
 
+# %% ../nbs/17_authors.ipynb #59b5da36
 def _split_branches(sd: dict, what: str) -> dict:
     "{'branch1': {...}, 'branch2': {...}} from their 'model' dict; errors for other networks."
     strip = {(k[7:] if k.startswith('module.') else k): v for k, v in sd.items()}
@@ -350,14 +366,7 @@ def _split_branches(sd: dict, what: str) -> dict:
                                  f'first: {rest[0]!r}')
     return out
 
-# %% ../nbs/17_authors.ipynb #a1700034
-CONVENTIONS = ('input: (RGB in [0, 1] - ImageNet mean) / ImageNet std',
-               'padding: zeros of the normalised image at the top and right, to multiples of 16',
-               'P = softmax(+cost); bsdual stores C = -cost, so that P = softmax(-C)',
-               'confidence: conf_est_net[0, 1, 2] read +cost of the heads [cost3, cost2, cost1]',
-               'branch pick: the larger sum of the final confidence map, branch1 on ties',
-               'upsampling: trilinear, align_corners=False; the channel attention is never used')
-
+# %% ../nbs/17_authors.ipynb #72d46737
 def _release_config(arch: dict, what: str, max_disp: int | None) -> Config:
     "The release preset with the architecture read from the weights (checked against `max_disp`)."
     if max_disp is not None and int(max_disp) != arch['max_disp']:
@@ -369,6 +378,7 @@ def _release_config(arch: dict, what: str, max_disp: int | None) -> Config:
         raise ReleaseFormatError(f'{what}: its weights make no valid release network: '
                                  f'{e}') from None
 
+# %% ../nbs/17_authors.ipynb #476a4657
 def _check_keys(kmap: dict, ours: dict, theirs: dict, cfg: Config, what: str):
     "Missing, unknown and mis-shaped keys of their file against our model: one error each."
     optional = {t for k, t in kmap.items() if k.endswith('num_batches_tracked')}   # older PyTorch
@@ -384,6 +394,14 @@ def _check_keys(kmap: dict, ours: dict, theirs: dict, cfg: Config, what: str):
         (t, got, want) = bad[0]
         raise ReleaseFormatError(f'{what}: {len(bad)} tensor(s) of another shape, first: {t!r} is '
                                  f'{got}, the release network (S={cfg.max_disp}) has {want}')
+
+# %% ../nbs/17_authors.ipynb #d28ae863
+CONVENTIONS = ('input: (RGB in [0, 1] - ImageNet mean) / ImageNet std',
+               'padding: zeros of the normalised image at the top and right, to multiples of 16',
+               'P = softmax(+cost); bsdual stores C = -cost, so that P = softmax(-C)',
+               'confidence: conf_est_net[0, 1, 2] read +cost of the heads [cost3, cost2, cost1]',
+               'branch pick: the larger sum of the final confidence map, branch1 on ties',
+               'upsampling: trilinear, align_corners=False; the channel attention is never used')
 
 def convert_release(ck, what: str = 'checkpoint', max_disp: int | None = None) -> dict:
     "Their checkpoint dict (torch.load(f)) -> a bsdual checkpoint dict (kind dual, arch release)."
@@ -410,6 +428,7 @@ def convert_release(ck, what: str = 'checkpoint', max_disp: int | None = None) -
     return {'format': 'bsdual', 'kind': 'dual', 'config': cfg.to_dict(), 'model': new,
             'source': source}
 
+# %% ../nbs/17_authors.ipynb #fbfb2e24
 def is_release(ck) -> bool:
     "True when `ck` is in their style: a non-bsdual dict whose 'model' has GwcNet-style keys."
     if not isinstance(ck, dict) or ck.get('format') == 'bsdual': return False
@@ -418,6 +437,7 @@ def is_release(ck) -> bool:
     heads = ('branch1.', 'branch2.', 'feature_extraction.', 'dres0.', 'classif', 'conf_est_net.')
     return any(isinstance(k, str) and k.removeprefix('module.').startswith(heads) for k in sd)
 
+# %% ../nbs/17_authors.ipynb #a1700033
 def from_foreign(ck, path) -> dict | None:
     "The hook of bsdual's registry: their checkpoint converted (errors name `path`), else None."
     if not is_release(ck): return None
@@ -462,6 +482,7 @@ def read_release(path, max_disp: int | None = None) -> dict:
     out['source'] |= {'file': path.name, 'sha256': hashlib.sha256(path.read_bytes()).hexdigest()}
     return out
 
+# %% ../nbs/17_authors.ipynb #dfadd707
 def convert_parser() -> argparse.ArgumentParser:
     "The options of `bsdual convert`."
     p = argparse.ArgumentParser(prog='bsdual convert', description="Convert the authors' "
@@ -474,6 +495,7 @@ def convert_parser() -> argparse.ArgumentParser:
     p.add_argument('--force', action='store_true', help='overwrite OUT')
     return p
 
+# %% ../nbs/17_authors.ipynb #578e4cdf
 def _convert(argv) -> int:
     "Body of `bsdual convert`."
     a = convert_parser().parse_args(argv)

@@ -32,12 +32,14 @@ ARMS = {
     'aps': dict(acs=False),
     'acs': dict(aps=False),
     'dual': dict(),
-    'dual_omega': dict(pseudo_threshold=0.8),   # round 2: the paper's confidence threshold (lesson 08)
+    # round 2: the paper's confidence threshold (lesson 08)
+    'dual_omega': dict(pseudo_threshold=0.8),
 }
 REGIMES = {'in_domain': dict(), 'shift': dict(synth_label_domain='shapes')}
 PRESET, PRECISION = 'tiny', 'fp32'          # float32: the same numbers on every CPU class
 LATER_KEYS = {'pseudo_threshold': 0.0}     # keys added after round 1, at the value it ran with
 
+# %% ../nbs/95_claim.ipynb #7c2a765a
 def study_config(regime: str, seed: int, **over) -> Config:
     "The preset of one regime and seed (float32), with `over` (e.g. semi_epochs) on top."
     if regime not in REGIMES: raise ValueError(f'--regime: {regime!r}: choose {", ".join(REGIMES)}')
@@ -45,11 +47,6 @@ def study_config(regime: str, seed: int, **over) -> Config:
 
 # %% ../nbs/95_claim.ipynb #bc3fb826
 N_BINS = 10
-
-def _mae_out3(d, s) -> tuple:
-    "MAE (px) and >3 px rate (%) of disparity d [H, W] on sample s's valid pixels."
-    m = disparity_metrics(d, s['disp'], s['valid'])
-    return m['mae'], m['out3']
 
 def reliability(K, ok, bins: int = N_BINS) -> dict:
     "Per bin of K in [0, 1]: the pixel count, how many are correct (`ok`) and the sum of K."
@@ -59,6 +56,12 @@ def reliability(K, ok, bins: int = N_BINS) -> dict:
     hit = torch.bincount(idx, weights=ok.double(), minlength=bins)
     ksum = torch.bincount(idx, weights=K, minlength=bins)
     return {'count': count.tolist(), 'correct': hit.tolist(), 'k_sum': ksum.tolist()}
+
+# %% ../nbs/95_claim.ipynb #37410e41
+def _mae_out3(d, s) -> tuple:
+    "MAE (px) and >3 px rate (%) of disparity d [H, W] on sample s's valid pixels."
+    m = disparity_metrics(d, s['disp'], s['valid'])
+    return m['mae'], m['out3']
 
 @torch.no_grad()
 def score_model(path, ds) -> dict:
@@ -84,9 +87,11 @@ def score_model(path, ds) -> dict:
         v = s['valid']
         for b in 'ab':
             t = reliability(K[b][v], (D[b] - s['disp']).abs()[v] < 3)
-            rel[b] = t if rel[b] is None else {k: [x + y for x, y in zip(rel[b][k], t[k])] for k in t}
+            rel[b] = t if rel[b] is None else {k: [x + y for x, y in zip(rel[b][k], t[k])]
+                                               for k in t}
     return {'rows': rows, 'reliability': rel}
 
+# %% ../nbs/95_claim.ipynb #6fc64f21
 def teacher_quality(path, cfg: Config) -> dict:
     "Each branch on the unlabelled pairs against their hidden GT: MAE, >3 px, confidently wrong."
     q = pseudo_label_quality(path, cfg)                    # lesson 15's measurement, per branch
@@ -110,13 +115,15 @@ def gradient_norms(path, cfg: Config, n_batches: int = 4) -> dict:
     for i in range(n_batches):
         lab = collate([rd.labelled[(i * B + j) % len(rd.labelled)] for j in range(B)])
         unl = collate([rd.unlabelled[(i * B + j) % len(rd.unlabelled)] for j in range(B)])
-        out['full'].append(norm(supervised_loss(model(lab['left'], lab['right']), lab, cfg, 'dual')[0]))
+        out['full'].append(norm(supervised_loss(model(lab['left'], lab['right']), lab, cfg,
+                                                'dual')[0]))
         out['self'].append(norm(unsupervised_loss(model(unl['left'], unl['right']), unl, cfg)[0]))
     f, s = float(np.mean(out['full'])), float(np.mean(out['self']))
     return {'grad_full': f, 'grad_self': s, 'ratio': s / f if f else math.nan}
 
+# %% ../nbs/95_claim.ipynb #9953a27c
 def diagnose_seed(out, regime: str, seed: int) -> dict:
-    "The warm-up model's teachers and the gradient norms at the start and end of the dual's semi stage."
+    "The warm-up teachers and the gradient norms at the start and end of the dual's semi stage."
     cfg = study_config(regime, seed)
     runs = Path(out) / regime / f'seed-{seed}' / 'runs'
     res = {'seed': seed, 'teachers_at_start': teacher_quality(runs / 'warmup' / 'model.pt', cfg),
@@ -126,7 +133,7 @@ def diagnose_seed(out, regime: str, seed: int) -> dict:
     f.write_text(json.dumps(res, indent=1))
     return res
 
-# %% ../nbs/95_claim.ipynb #9953a27c
+# %% ../nbs/95_claim.ipynb #2d0917a6
 def code_commit() -> str:
     "The git commit of the bsdual checkout (with '+dirty' for uncommitted changes), or 'unknown'."
     root = Path(__file__).resolve().parents[1]
@@ -138,12 +145,15 @@ def code_commit() -> str:
     except (OSError, subprocess.SubprocessError): return 'unknown'
     return (h + ('+dirty' if dirty else '')) if h else 'unknown'
 
+# %% ../nbs/95_claim.ipynb #37b3ff45
 def command_line(argv) -> str:
-    "A run's command as a user types it: `python -m bsdual.claim ...` for the module (no local paths)."
+    "A run's command as a user types it: `python -m bsdual.claim ...`, no local paths."
     argv = list(argv)
-    if argv and Path(argv[0]).name == 'claim.py': return ' '.join(['python -m bsdual.claim', *argv[1:]])
+    if argv and Path(argv[0]).name == 'claim.py':
+        return ' '.join(['python -m bsdual.claim', *argv[1:]])
     return ' '.join(argv)
 
+# %% ../nbs/95_claim.ipynb #95f72107
 def point_dir(semi_epochs=None, labels=None) -> str:
     "The sub-folder of a curve point in a seed's folder: '' (the preset), semi-N or labels-N."
     if semi_epochs is not None and labels is not None:
@@ -151,9 +161,10 @@ def point_dir(semi_epochs=None, labels=None) -> str:
     if semi_epochs is not None: return f'semi-{int(semi_epochs)}'
     return '' if labels is None else f'labels-{int(labels)}'
 
+# %% ../nbs/95_claim.ipynb #393e8353
 def run_seed(out, regime: str, seed: int, arms=tuple(ARMS), semi_epochs=None, progress=False,
              labels=None) -> dict:
-    "Train and score one seed of `regime`: the warm-up model and every arm; adds them to scores.json."
+    "Train and score one seed of `regime` (warm-up model and every arm) into scores.json."
     over = {} if semi_epochs is None else {'semi_epochs': int(semi_epochs)}
     if labels is not None: over['synth_labelled'] = int(labels)
     cfg = study_config(regime, seed, **over)
@@ -164,7 +175,7 @@ def run_seed(out, regime: str, seed: int, arms=tuple(ARMS), semi_epochs=None, pr
     base = train_base(cfg, base_dir, progress)
     data = benchmark(cfg)
     f = root / 'scores.json'
-    old = json.loads(f.read_text())['arms'] if f.is_file() else {}       # arms of an earlier call
+    old = json.loads(f.read_text())['arms'] if f.is_file() else {}   # arms of an earlier call
     commit, command = code_commit(), command_line(sys.argv)
     res = {'regime': regime, 'seed': seed, 'commit': commit, 'precision': PRECISION,
            'command': command, 'n_test': len(data['test']), 'arms': dict(old)}
@@ -193,6 +204,7 @@ def sign_flip_test(diffs) -> float:
     obs = abs(d.sum())
     return float(np.mean(np.abs(signs @ d) >= obs - 1e-12 * max(1.0, obs)))
 
+# %% ../nbs/95_claim.ipynb #42919549
 def bootstrap_ci(diffs, n_boot: int = 10000, level: float = 0.95, seed: int = 0) -> tuple:
     "Percentile bootstrap CI of the mean of `diffs` (seeds resampled with replacement)."
     d = np.asarray(diffs, np.float64)
@@ -201,6 +213,7 @@ def bootstrap_ci(diffs, n_boot: int = 10000, level: float = 0.95, seed: int = 0)
     lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
     return float(lo), float(hi)
 
+# %% ../nbs/95_claim.ipynb #3d5a2296
 def holm(pvals: dict) -> dict:
     "Holm's step-down adjusted p-values of a family {name: p}."
     order = sorted(pvals, key=pvals.get)
@@ -218,6 +231,7 @@ def spearman(x, y) -> float:
     if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0: return math.nan
     return float(spearmanr(x, y).statistic)
 
+# %% ../nbs/95_claim.ipynb #f7da0bc1
 def pick_metrics(rows: list) -> dict:
     "Regret of the mean-K pick and of the best constant pick, accuracy, ties, Spearman (one model)."
     a, b = (np.array([r[f'mae_{k}'] for r in rows]) for k in 'ab')
@@ -226,13 +240,15 @@ def pick_metrics(rows: list) -> dict:
     const = a if a.mean() <= b.mean() else b
     decided = a != b
     right = (pick == oracle) & decided
-    return {'regret': float((pick - oracle).mean()), 'regret_constant': float((const - oracle).mean()),
+    return {'regret': float((pick - oracle).mean()),
+            'regret_constant': float((const - oracle).mean()),
             'constant': 'A' if a.mean() <= b.mean() else 'B',
             'accuracy': float(right.sum() / max(decided.sum(), 1)),
             'constant_accuracy': float(((const == oracle) & decided).sum() / max(decided.sum(), 1)),
             'picked_a': int(sum(r['pick'] == 0 for r in rows)), 'k_ties': int((ka == kb).sum()),
             'mae_ties': int((~decided).sum()), 'spearman': spearman(ka - kb, b - a)}
 
+# %% ../nbs/95_claim.ipynb #b898a3ac
 def ece(rel: dict) -> float:
     "Expected calibration error of K from a reliability table {'count', 'correct', 'k_sum'}."
     n, c, k = (np.asarray(rel[x], np.float64) for x in ('count', 'correct', 'k_sum'))
@@ -247,6 +263,7 @@ PRIMARY, REFERENCE = 'branch_mae', 'dual'
 FAMILIES = {'controls': ('sup', 'sup_bn', 'mean_teacher'),   # decide the claim (Holm within each)
             'ablations': ('uni', 'aps', 'acs')}              # the method's own parts, reported
 
+# %% ../nbs/95_claim.ipynb #5b9a30f4
 def seed_endpoints(arm: dict) -> dict:
     "The endpoints of one arm in one seed: means over its test pairs."
     rows = arm['rows']
@@ -257,11 +274,13 @@ def seed_endpoints(arm: dict) -> dict:
             'oracle_mae': m(lambda r: r['mae_oracle']), 'mae_a': m(lambda r: r['mae_a']),
             'mae_b': m(lambda r: r['mae_b'])}
 
+# %% ../nbs/95_claim.ipynb #edb05f41
 def decide(mean: float, p_holm: float, alpha: float = 0.05, ref: str = 'dual') -> str:
     "The pre-registered decision for ref - control: beats, loses to, or no detectable difference."
     if p_holm < alpha: return f'{ref} better' if mean < 0 else f'{ref} worse'
     return 'no detectable difference'
 
+# %% ../nbs/95_claim.ipynb #eef97174
 def compare(per_seed: dict, arms, endpoint: str, ref: str = REFERENCE) -> dict:
     "ref - arm per seed for each arm: diffs, mean, CI, sign-flip p, Holm p within `arms`, decision."
     seeds = sorted(per_seed, key=int)
@@ -276,9 +295,11 @@ def compare(per_seed: dict, arms, endpoint: str, ref: str = REFERENCE) -> dict:
         out[a]['decision'] = decide(out[a]['mean'], adj[a], ref=ref)
     return out
 
+# %% ../nbs/95_claim.ipynb #da8c29ef
 def collect(runs, regime: str) -> dict:
     "Every seed's scores of `regime` in `runs` -> the regime's result dict (see above)."
-    files = sorted(Path(runs, regime).glob('seed-*/scores.json'), key=lambda f: int(f.parent.name[5:]))
+    files = sorted(Path(runs, regime).glob('seed-*/scores.json'),
+                   key=lambda f: int(f.parent.name[5:]))
     if not files: raise FileNotFoundError(f'{Path(runs, regime)}: no seed-*/scores.json')
     scores = {str(json.loads(f.read_text())['seed']): json.loads(f.read_text()) for f in files}
     first = next(iter(scores.values()))
@@ -287,7 +308,8 @@ def collect(runs, regime: str) -> dict:
     picks = {s: {a: pick_metrics(sc['arms'][a]['rows']) for a in arms} for s, sc in scores.items()}
     cal = {s: {a: {b: ece(sc['arms'][a]['reliability'][b]) for b in 'ab'} for a in arms}
            for s, sc in scores.items()}
-    rel = {a: {b: {k: np.sum([sc['arms'][a]['reliability'][b][k] for sc in scores.values()], 0).tolist()
+    rel = {a: {b: {k: np.sum([sc['arms'][a]['reliability'][b][k] for sc in scores.values()],
+                             0).tolist()
                    for k in ('count', 'correct', 'k_sum')} for b in 'ab'} for a in arms}
     teach = {s: {a: sc['arms'][a].get('teachers') for a in arms} for s, sc in scores.items()}
     diag = {str(json.loads(f.read_text())['seed']): json.loads(f.read_text())
@@ -307,17 +329,21 @@ def collect(runs, regime: str) -> dict:
             'diagnostics': {s: diag[s] for s in sorted(diag, key=int)},
             'tests': tests}
 
-# %% ../nbs/95_claim.ipynb #5b9a30f4
+# %% ../nbs/95_claim.ipynb #6a5b68d3
 ARM_LABELS = {'warmup': 'warm-up model (start of every arm)', 'sup': 'supervised',
-              'sup_bn': 'supervised + BN on the unlabelled (AdaBN)', 'mean_teacher': 'mean teacher (EMA)',
+              'sup_bn': 'supervised + BN on the unlabelled (AdaBN)',
+              'mean_teacher': 'mean teacher (EMA)',
               'uni': 'unidirectional (A -> B)', 'aps': 'APS only', 'acs': 'ACS only',
               'dual': 'dual branch, APS + ACS',
               'dual_omega': 'dual branch, pseudo-labels where K >= 0.8'}
-REGIME_LABELS = {'in_domain': 'In-domain labels', 'shift': 'Labels from another domain (FlyingShapes)'}
+REGIME_LABELS = {'in_domain': 'In-domain labels',
+                 'shift': 'Labels from another domain (FlyingShapes)'}
 
+# %% ../nbs/95_claim.ipynb #9f39da76
 def _f(x, d=3) -> str: return 'n/a' if x is None or not math.isfinite(x) else f'{x:.{d}f}'
 def _pv(p) -> str: return f'{p:.4f}' if p < 0.01 else f'{p:.3f}'
 
+# %% ../nbs/95_claim.ipynb #09dc5a7a
 def _over(res, arm, e=PRIMARY) -> tuple:
     "Mean and sd over seeds of endpoint e of arm."
     v = [res['per_seed'][s][arm][e] for s in res['seeds']]
@@ -326,8 +352,9 @@ def _over(res, arm, e=PRIMARY) -> tuple:
 def claim_table(res: dict, endpoint: str = PRIMARY) -> str:
     "Per arm: every seed's value, mean ± sd, and dual - arm with CI, sign-flip p, Holm p, decision."
     seeds, t = res['seeds'], res['tests'][endpoint]
-    head = ['arm'] + [f's{s}' for s in seeds] + ['mean ± sd', 'dual - arm', '95 % CI', 'dual better in',
-                                                  'p (sign flip)', 'p (Holm)', 'decision']
+    head = ['arm'] + [f's{s}' for s in seeds] + ['mean ± sd', 'dual - arm', '95 % CI',
+                                                  'dual better in', 'p (sign flip)', 'p (Holm)',
+                                                  'decision']
     lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     for a in res['arms']:
         m, sd = _over(res, a, endpoint)
@@ -336,15 +363,18 @@ def claim_table(res: dict, endpoint: str = PRIMARY) -> str:
         if a in t:
             c = t[a]
             cells += [f"{c['mean']:+.3f}", f"[{c['ci'][0]:+.3f}, {c['ci'][1]:+.3f}]",
-                      f"{c['better_in']} of {len(seeds)}", _pv(c['p']), _pv(c['p_holm']), c['decision']]
+                      f"{c['better_in']} of {len(seeds)}", _pv(c['p']), _pv(c['p_holm']),
+                      c['decision']]
         else: cells += ['—'] * 6
         lines.append('| ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines)
 
+# %% ../nbs/95_claim.ipynb #bf7d372e
 def pick_table(res: dict) -> str:
-    "Per arm, mean over seeds: regret of the pick and of the best constant pick, accuracy, ties, ECE."
+    "Per arm, mean over seeds: regret of the pick and the best constant pick, accuracy, ties, ECE."
     head = ['arm', 'regret of the pick (px)', 'regret of the best constant pick (px)',
-            'pick right (%)', 'constant right (%)', 'K ties', 'Spearman dK vs dMAE', 'ECE of K (A / B)']
+            'pick right (%)', 'constant right (%)', 'K ties', 'Spearman dK vs dMAE',
+            'ECE of K (A / B)']
     lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     S = res['seeds']
     for a in res['arms']:
@@ -358,6 +388,7 @@ def pick_table(res: dict) -> str:
             f'{e[0]:.3f} / {e[1]:.3f}']) + ' |')
     return '\n'.join(lines)
 
+# %% ../nbs/95_claim.ipynb #a4fdaf85
 _TEACHER_HEAD = ['MAE on the unlabelled (px)', '>3 px (%)', 'wrong by >3 px with K > 0.5 (%)']
 
 def _teacher_cells(ts: list) -> str:
@@ -374,8 +405,9 @@ def teacher_table(res: dict) -> str:
         if ts: lines.append(f"| {ARM_LABELS.get(a, a)} | {_teacher_cells(ts)} |")
     return '\n'.join(lines)
 
+# %% ../nbs/95_claim.ipynb #ec43c50f
 def diagnostics_table(res: dict) -> str:
-    "Per seed: the warm-up teachers on the unlabelled pairs, |grad L_self| / |grad L_full| at start, end."
+    "Per seed: warm-up teachers on unlabelled pairs, |grad L_self| / |grad L_full| at start, end."
     d = res.get('diagnostics') or {}
     if not d: return '(no diagnostics run)'
     head = ['seed', 'teachers at the start: >3 px (%)', 'of which K > 0.5 (%)',
@@ -389,42 +421,63 @@ def diagnostics_table(res: dict) -> str:
                      f"{v['grad_at_start']['ratio']:.3f} | {v['grad_at_end']['ratio']:.3f} |")
     return '\n'.join(lines)
 
-def findings(res: dict) -> str:
-    "What the measurements say about why, as sentences whose every number and verdict is computed."
-    S, t, out = res['seeds'], res['tests'][PRIMARY], []
-    if 'sup' in t:
-        c = t['sup']
-        side = 'higher' if c['mean'] > 0 else 'lower'
-        n = sum((x > 0) if c['mean'] > 0 else (x < 0) for x in c['diffs'])
-        out.append(f"Against supervision alone the dual branch's branch MAE is {side} in {n} of "
-                   f"{len(S)} seeds (mean {c['mean']:+.3f} px, 95 % CI [{c['ci'][0]:+.3f}, "
-                   f"{c['ci'][1]:+.3f}]; sign-flip p {_pv(c['p'])} unadjusted, "
-                   f"{_pv(c['p_holm'])} after Holm).")
+# %% ../nbs/95_claim.ipynb #b3a450c1
+def _sup_finding(res: dict) -> str:
+    "The sentence on the dual branch against supervision alone, or '' if it was not compared."
+    S, t = res['seeds'], res['tests'][PRIMARY]
+    if 'sup' not in t: return ''
+    c = t['sup']
+    side = 'higher' if c['mean'] > 0 else 'lower'
+    n = sum((x > 0) if c['mean'] > 0 else (x < 0) for x in c['diffs'])
+    return (f"Against supervision alone the dual branch's branch MAE is {side} in {n} of "
+            f"{len(S)} seeds (mean {c['mean']:+.3f} px, 95 % CI [{c['ci'][0]:+.3f}, "
+            f"{c['ci'][1]:+.3f}]; sign-flip p {_pv(c['p'])} unadjusted, "
+            f"{_pv(c['p_holm'])} after Holm).")
+
+# %% ../nbs/95_claim.ipynb #a62644f0
+def _diagnostics_finding(res: dict) -> str:
+    "The sentence on the gradient norms and the warm-up teachers, or '' without diagnostics."
     d = res.get('diagnostics') or {}
-    if d:
-        ratio = [v['grad_at_start']['ratio'] for v in d.values()]
-        o3 = [np.mean([v['teachers_at_start'][b]['out3'] for b in 'ab']) for v in d.values()]
-        cw = [np.mean([v['teachers_at_start'][b]['confident_wrong'] for b in 'ab']) for v in d.values()]
-        share = 100 * float(np.sum(cw) / np.sum(o3)) if np.sum(o3) else math.nan
-        out.append(f"The unlabelled pairs do move the weights: at the start of the semi stage the "
-                   f"DEnets' gradient of L_self is {min(ratio):.2f}-{max(ratio):.2f} times that of "
-                   f"L_full ({len(d)} seeds). What they teach: the warm-up branches are wrong by more "
-                   f"than 3 px on {min(o3):.1f}-{max(o3):.1f} % of the unlabelled pixels, and {share:.0f} % "
-                   f"of those wrong pixels have K > 0.5: APS and ACS pass those errors on to the "
-                   f"other branch with a confidence weight above one half.")
+    if not d: return ''
+    ratio = [v['grad_at_start']['ratio'] for v in d.values()]
+    o3 = [np.mean([v['teachers_at_start'][b]['out3'] for b in 'ab']) for v in d.values()]
+    cw = [np.mean([v['teachers_at_start'][b]['confident_wrong'] for b in 'ab']) for v in d.values()]
+    share = 100 * float(np.sum(cw) / np.sum(o3)) if np.sum(o3) else math.nan
+    return (f"The unlabelled pairs do move the weights: at the start of the semi stage the "
+            f"DEnets' gradient of L_self is {min(ratio):.2f}-{max(ratio):.2f} times that of "
+            f"L_full ({len(d)} seeds). What they teach: the warm-up branches are wrong by more "
+            f"than 3 px on {min(o3):.1f}-{max(o3):.1f} % of the unlabelled pixels, and "
+            f"{share:.0f} % of those wrong pixels have K > 0.5: APS and ACS pass those errors on "
+            f"to the other branch with a confidence weight above one half.")
+
+# %% ../nbs/95_claim.ipynb #af527294
+def _pick_finding(res: dict) -> str:
+    "The sentence on the trained arms whose pick has a smaller regret than the best constant pick."
+    S = res['seeds']
     both = [a for a in res['arms'] if a != 'warmup']
     beats = [a for a in both if np.mean([res['picks'][s][a]['regret'] for s in S])
              < np.mean([res['picks'][s][a]['regret_constant'] for s in S])]
-    out.append(f"The pick (larger mean K) has a smaller regret than the best constant pick for "
-               f"{len(beats)} of the {len(both)} trained arms" +
-               (f" ({', '.join(ARM_LABELS[a] for a in beats)})" if beats else '') + '.')
-    if 'sup' in res['arms'] and 'sup' in t:
-        avg = np.mean([res['per_seed'][s]['sup']['avg_mae'] for s in S])
-        dual_pick = np.mean([res['per_seed'][s][REFERENCE]['pick_mae'] for s in S])
-        out.append(f"Two supervised branches averaged, (D_a + D_b)/2, reach {avg:.3f} px MAE against "
-                   f"{dual_pick:.3f} px for the dual branch's pick (means over seeds).")
-    return ' '.join(out)
+    return (f"The pick (larger mean K) has a smaller regret than the best constant pick for "
+            f"{len(beats)} of the {len(both)} trained arms" +
+            (f" ({', '.join(ARM_LABELS[a] for a in beats)})" if beats else '') + '.')
 
+# %% ../nbs/95_claim.ipynb #245e7265
+def _average_finding(res: dict) -> str:
+    "The sentence on sup's (D_a + D_b)/2 against the dual branch's pick, or '' without sup."
+    S, t = res['seeds'], res['tests'][PRIMARY]
+    if not ('sup' in res['arms'] and 'sup' in t): return ''
+    avg = np.mean([res['per_seed'][s]['sup']['avg_mae'] for s in S])
+    dual_pick = np.mean([res['per_seed'][s][REFERENCE]['pick_mae'] for s in S])
+    return (f"Two supervised branches averaged, (D_a + D_b)/2, reach {avg:.3f} px MAE against "
+            f"{dual_pick:.3f} px for the dual branch's pick (means over seeds).")
+
+# %% ../nbs/95_claim.ipynb #9951886a
+def findings(res: dict) -> str:
+    "What the measurements say about why, as sentences whose every number and verdict is computed."
+    out = [_sup_finding(res), _diagnostics_finding(res), _pick_finding(res), _average_finding(res)]
+    return ' '.join(x for x in out if x)
+
+# %% ../nbs/95_claim.ipynb #351d9630
 def claim_sentence(res: dict) -> str:
     "The regime's decided result in one sentence (primary endpoint), with its numbers."
     t, n = res['tests'][PRIMARY], len(res['seeds'])
@@ -433,18 +486,21 @@ def claim_sentence(res: dict) -> str:
     for a in res['family']:
         c, (m, sd) = t[a], _over(res, a)
         parts.append(f"{ARM_LABELS[a]} {m:.3f} ± {sd:.3f} (dual - it {c['mean']:+.3f} px, 95 % CI "
-                     f"[{c['ci'][0]:+.3f}, {c['ci'][1]:+.3f}], dual better in {c['better_in']} of {n} "
-                     f"seeds, Holm p {_pv(c['p_holm'])}: {c['decision']})")
-    helps = all(t[a]['decision'] == 'dual better' for a in ('sup', 'sup_bn', 'mean_teacher') if a in t)
+                     f"[{c['ci'][0]:+.3f}, {c['ci'][1]:+.3f}], dual better in {c['better_in']} of "
+                     f"{n} seeds, Holm p {_pv(c['p_holm'])}: {c['decision']})")
+    helps = all(t[a]['decision'] == 'dual better' for a in ('sup', 'sup_bn', 'mean_teacher')
+                if a in t)
     verdict = ('the dual branch helps' if helps else
                'the claim "the dual branch helps" is not supported')
     return (f"**{REGIME_LABELS[res['regime']]}, {n} seeds:** branch MAE of the dual branch "
-            f"{dm:.3f} ± {dsd:.3f} px; " + '; '.join(parts) + f". Decision: {verdict} in this regime.")
+            f"{dm:.3f} ± {dsd:.3f} px; " + '; '.join(parts) + f". Decision: {verdict} in this "
+            f"regime.")
 
+# %% ../nbs/95_claim.ipynb #22b80571
 def reliability_figure(res: dict, arms=('sup', 'dual')):
     "K's reliability diagram per arm (both branches, all seeds pooled): accuracy vs mean K per bin."
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(4.6, 4.2))
+    fig, ax = plt.subplots(figsize=(5.2, 6.0), layout='constrained')
     ax.plot([0, 1], [0, 1], color='0.6', lw=1, ls='--', label='calibrated')
     for a in arms:
         if a not in res['reliability']: continue
@@ -453,12 +509,13 @@ def reliability_figure(res: dict, arms=('sup', 'dual')):
         keep = r['count'] > 0
         ax.plot(r['k_sum'][keep] / r['count'][keep], r['correct'][keep] / r['count'][keep], 'o-',
                 label=ARM_LABELS.get(a, a))
-    ax.set(xlabel='mean K in the bin', ylabel='share of pixels within 3 px', xlim=(0, 1), ylim=(0, 1),
-           title=f"K's reliability, {REGIME_LABELS[res['regime']].lower()}")
-    ax.legend(fontsize=7, loc='lower right')
-    fig.tight_layout()
+    rl = REGIME_LABELS[res['regime']]
+    ax.set(xlabel='mean K in the bin', ylabel='share of pixels within 3 px', xlim=(0, 1),
+           ylim=(0, 1), title=f"K's reliability,\n{rl[0].lower() + rl[1:]}")
+    fig.legend(loc='outside lower center')                     # under the axes: covers no curve
     return fig
 
+# %% ../nbs/95_claim.ipynb #d0e17f5f
 def results_markdown(res: dict) -> str:
     "The whole report of one regime: sentence, primary table, secondary tables, pick, teachers."
     n = len(res['seeds'])
@@ -468,17 +525,20 @@ def results_markdown(res: dict) -> str:
            claim_table(res)]
     for e in ENDPOINTS:
         if e == PRIMARY: continue
-        out += ['', f'Secondary, {ENDPOINTS[e]} (reported, not decided on):', '', claim_table(res, e)]
+        out += ['', f'Secondary, {ENDPOINTS[e]} (reported, not decided on):', '',
+                claim_table(res, e)]
     out += ['', 'The pick and the calibration of K (means over seeds):', '', pick_table(res), '',
-            'The final branches as teachers, on the unlabelled pairs (their hidden ground truth):', '',
-            teacher_table(res), '',
-            'Diagnostics (dual branch): the warm-up teachers on the unlabelled pairs, and the DEnets\' '
-            'gradient norms of L_self against L_full at the start and end of the semi stage:', '',
+            'The final branches as teachers, on the unlabelled pairs (their hidden ground truth):',
+            '', teacher_table(res), '',
+            'Diagnostics (dual branch): the warm-up teachers on the unlabelled pairs, and the '
+            'DEnets\' gradient norms of L_self against L_full at the start and end of the semi '
+            'stage:', '',
             diagnostics_table(res), '',
             f"Code {', '.join(c[:10] for c in res['commits'])}; commands: "
             + '; '.join(f'`{c}`' for c in res['commands']) + '.']
     return '\n'.join(out)
 
+# %% ../nbs/95_claim.ipynb #0f8cf288
 def readme_summary(results: dict) -> str:
     "The README's paragraph on the claim: one sentence per regime and round-2 family that ran."
     lines = [f'- {claim_sentence(results[r])}' for r in REGIMES if r in results]
@@ -488,23 +548,27 @@ def readme_summary(results: dict) -> str:
               if any(p['run'] and not p.get('preset') for p in f['points'].values())]
     return '\n'.join(lines)
 
-# %% ../nbs/95_claim.ipynb #edb05f41
+# %% ../nbs/95_claim.ipynb #6dc68083
 ROUND2 = {   # family: (curve key or None, the points, the preset's point, arms, ref)
     'semi_length': ('semi_epochs', (24, 60), 6, ('sup',), 'dual'),
     'threshold': (None, (None,), None, ('sup', 'dual'), 'dual_omega'),
     'labels': ('synth_labelled', (2, 4, 16), 8, ('sup',), 'dual'),
     'ablations': (None, (None,), None, ('uni', 'aps', 'acs'), 'dual'),
 }
-ROUND2_LABELS = {'semi_length': 'Semi-length curve: dual vs supervised per semi stage length',
-                 'threshold': "The paper's confidence threshold (dual_omega) vs supervised and dual",
-                 'labels': 'Label-scarcity curve: dual vs supervised per number of labelled pairs',
-                 'ablations': "The method's parts: dual vs each ablation"}
+ROUND2_LABELS = {
+    'semi_length': 'Semi-length curve: dual vs supervised per semi stage length',
+    'threshold': "The paper's confidence threshold (dual_omega) vs supervised and dual",
+    'labels': 'Label-scarcity curve: dual vs supervised per number of labelled pairs',
+    'ablations': "The method's parts: dual vs each ablation",
+}
 
+# %% ../nbs/95_claim.ipynb #4df3b96a
 def _point_folder(key, value) -> str:
     "The seed sub-folder of a round-2 point (see point_dir)."
     if key is None: return ''
     return point_dir(**({'semi_epochs': value} if key == 'semi_epochs' else {'labels': value}))
 
+# %% ../nbs/95_claim.ipynb #93cd1e2f
 def _round2_scores(runs, regime, seeds, folder) -> dict:
     "{seed: scores dict} of one point, for the seeds that have one."
     out = {}
@@ -513,6 +577,7 @@ def _round2_scores(runs, regime, seeds, folder) -> dict:
         if f.is_file(): out[s] = json.loads(f.read_text())
     return out
 
+# %% ../nbs/95_claim.ipynb #8e6499e5
 def _check_warmup(preset: dict, scores: dict, folder: str):
     "Raise unless each seed's point starts from the warm-up of its preset-length arms."
     for s, sc in scores.items():
@@ -522,6 +587,7 @@ def _check_warmup(preset: dict, scores: dict, folder: str):
             raise ValueError(f'seed {s} ({folder}): the warm-up model differs from the one of its '
                              f"preset-length arms ({new['branch_mae']} vs {old['branch_mae']} px)")
 
+# %% ../nbs/95_claim.ipynb #b522ba68
 def _point(sc, seeds, arms, ref) -> dict:
     "One point of a family: complete (every seed has every arm) or not, with its per-seed values."
     need = (*arms, ref)
@@ -535,14 +601,31 @@ def _point(sc, seeds, arms, ref) -> dict:
     pt['seconds'] = {s: sc[s]['seconds'] for s in seeds}
     pt['config'] = {a: sc[seeds[0]]['arms'][a]['config'] for a in need}
     pt['teachers'] = {s: {a: sc[s]['arms'][a].get('teachers') for a in need} for s in seeds}
-    pt['reliability'] = {a: {b: {k: np.sum([sc[s]['arms'][a]['reliability'][b][k] for s in seeds],
-                                           0).tolist() for k in ('count', 'correct', 'k_sum')}
+    pt['reliability'] = {a: {b: {k: np.sum([sc[s]['arms'][a]['reliability'][b][k]
+                                            for s in seeds], 0).tolist()
+                                 for k in ('count', 'correct', 'k_sum')}
                              for b in 'ab'} for a in ('warmup', *need)
                          if all(sc[s]['arms'][a].get('reliability') for s in seeds)}
     return pt
 
+# %% ../nbs/95_claim.ipynb #34fbf2e7
+def _family_tests(ptests: dict, values, arms, ref) -> dict:
+    "Per endpoint, point and arm: the tests of `ptests` with Holm over the registered comparisons."
+    tests = {}
+    for e in ENDPOINTS:                                       # Holm over the registered comparisons
+        raw = {f'{v}|{a}': (ptests[str(v)][e][a]['p'] if str(v) in ptests else 1.0)
+               for v in values for a in arms}
+        adj = holm(raw)
+        tests[e] = {v: {a: {**ptests[v][e][a], 'p_holm': adj.get(f'{v}|{a}'),
+                            'decision': (decide(ptests[v][e][a]['mean'], adj[f'{v}|{a}'],
+                                                ref=ref)
+                                         if f'{v}|{a}' in adj else 'outside the family')}
+                        for a in arms} for v in ptests}
+    return tests
+
+# %% ../nbs/95_claim.ipynb #50deb2ed
 def _family(runs, regime, seeds, name) -> dict:
-    "One round-2 family: per point the per-seed endpoints, the tests, Holm over the registered ones."
+    "One round-2 family: per point the per-seed endpoints, the tests, Holm over registered ones."
     key, values, preset_value, arms, ref = ROUND2[name]
     preset = _round2_scores(runs, regime, seeds, '')
     points, ptests = {}, {}
@@ -556,22 +639,15 @@ def _family(runs, regime, seeds, name) -> dict:
         pt = _point(preset, seeds, arms, ref)
         if pt['run']:
             pt['preset'] = True
-            ptests[str(preset_value)] = {e: compare(pt['per_seed'], arms, e, ref) for e in ENDPOINTS}
+            ptests[str(preset_value)] = {e: compare(pt['per_seed'], arms, e, ref)
+                                         for e in ENDPOINTS}
         points[str(preset_value)] = pt
-    tests = {}
-    for e in ENDPOINTS:                                       # Holm over the registered comparisons
-        raw = {f'{v}|{a}': (ptests[str(v)][e][a]['p'] if str(v) in ptests else 1.0)
-               for v in values for a in arms}
-        adj = holm(raw)
-        tests[e] = {v: {a: {**ptests[v][e][a], 'p_holm': adj.get(f'{v}|{a}'),
-                            'decision': (decide(ptests[v][e][a]['mean'], adj[f'{v}|{a}'],
-                                                ref=ref)
-                                         if f'{v}|{a}' in adj else 'outside the family')}
-                        for a in arms} for v in ptests}
+    tests = _family_tests(ptests, values, arms, ref)
     order = sorted(points, key=lambda x: (x == 'None', float(x) if x != 'None' else 0))
     return {'key': key, 'arms': list(arms), 'ref': ref, 'points': {v: points[v] for v in order},
             'tests': tests, 'n_seeds': len(seeds)}
 
+# %% ../nbs/95_claim.ipynb #9a2d974f
 ROUND2_SEEDS = tuple(str(s) for s in range(8))          # the registered seeds 0-7
 
 def collect_round2(runs, regime: str = 'in_domain', seeds=ROUND2_SEEDS) -> dict:
@@ -581,7 +657,7 @@ def collect_round2(runs, regime: str = 'in_domain', seeds=ROUND2_SEEDS) -> dict:
     return {'regime': regime, 'round': 2, 'seeds': seeds, 'precision': PRECISION,
             'primary': PRIMARY, 'families': fam}
 
-# %% ../nbs/95_claim.ipynb #eef97174
+# %% ../nbs/95_claim.ipynb #78a97f9d
 _POINT = {'semi_epochs': '{} semi epochs', 'synth_labelled': '{} labelled pairs',
           None: "the preset's schedule"}
 
@@ -590,8 +666,9 @@ def _mean_sd(per, arm, e=PRIMARY) -> str:
     v = [per[s][arm][e] for s in per]
     return f'{np.mean(v):.3f} ± {np.std(v, ddof=1):.3f}'
 
+# %% ../nbs/95_claim.ipynb #8dd4ac5c
 def round2_table(fam: dict, endpoint: str = PRIMARY) -> str:
-    "One family: per point and compared arm, both arms' mean ± sd, the difference, its tests, decision."
+    "One family: per point and arm, both means ± sd, the difference, its tests, the decision."
     ref, t = fam['ref'], fam['tests'][endpoint]
     head = ['point', f'{ref}: mean ± sd', 'arm', 'arm: mean ± sd', f'{ref} - arm', '95 % CI',
             f'{ref} better in', 'p (sign flip)', 'p (Holm)', 'decision']
@@ -612,6 +689,7 @@ def round2_table(fam: dict, endpoint: str = PRIMARY) -> str:
             lines.append('| ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines)
 
+# %% ../nbs/95_claim.ipynb #bfaa2f3f
 def round2_sentence(name: str, fam: dict) -> str:
     "The family's result in one sentence per compared point and arm (primary endpoint)."
     ref, t, parts = fam['ref'], fam['tests'][PRIMARY], []
@@ -624,10 +702,11 @@ def round2_sentence(name: str, fam: dict) -> str:
                  f"Holm p {_pv(c['p_holm'])}: {c['decision']}")
             lead = '' if fam['key'] is None else f'{where}: '
             parts.append(f"{lead}{ref} - {a} {c['mean']:+.3f} px (95 % CI [{c['ci'][0]:+.3f}, "
-                         f"{c['ci'][1]:+.3f}], {ref} better in {c['better_in']} of {len(c['diffs'])} "
-                         f"seeds, {p})")
+                         f"{c['ci'][1]:+.3f}], {ref} better in {c['better_in']} of "
+                         f"{len(c['diffs'])} seeds, {p})")
     return f"**{ROUND2_LABELS[name]}.** " + ('; '.join(parts) if parts else 'not run') + '.'
 
+# %% ../nbs/95_claim.ipynb #fb4a3687
 def round2_replication(res: dict) -> str:
     "Round 1's in-domain dual vs sup, rerun in round 2 (another machine): one sentence, or ''."
     fam = res['families']['semi_length']
@@ -641,6 +720,7 @@ def round2_replication(res: dict) -> str:
             f"supervision's in {k} of {n} seeds (dual - sup {c['mean']:+.3f} px, 95 % CI "
             f"[{c['ci'][0]:+.3f}, {c['ci'][1]:+.3f}], sign-flip p {_pv(c['p'])}).")
 
+# %% ../nbs/95_claim.ipynb #0b35a066
 def round2_teachers(fam: dict) -> str:
     "Per point and arm, means over seeds and branches: the final model on the unlabelled pairs."
     head = ['point', 'arm', *_TEACHER_HEAD]
@@ -652,16 +732,19 @@ def round2_teachers(fam: dict) -> str:
                                 f"{_teacher_cells(ts)} |")
     return '\n'.join(lines) if len(lines) > 2 else ''
 
+# %% ../nbs/95_claim.ipynb #8d8ae8bf
 def threshold_split(rel: dict, omega: float = 0.8) -> dict:
-    "From a pooled reliability table (both branches): share of pixels with K >= omega, their error."
-    n, c = (np.add(*[np.asarray(rel[b][k], np.float64) for b in 'ab']) for k in ('count', 'correct'))
+    "From a pooled reliability table (both branches): share of pixels with K >= omega, errors."
+    n, c = (np.add(*[np.asarray(rel[b][k], np.float64) for b in 'ab'])
+            for k in ('count', 'correct'))
     hi = np.arange(len(n)) >= round(omega * len(n))                # the bins at and above omega
     wrong = lambda m: 100 * (1 - c[m].sum() / n[m].sum()) if n[m].sum() else math.nan
     return {'kept': 100 * float(n[hi].sum() / n.sum()), 'wrong_kept': float(wrong(hi)),
             'wrong_dropped': float(wrong(~hi))}
 
+# %% ../nbs/95_claim.ipynb #bd3b9b1c
 def threshold_sentence(res: dict) -> str:
-    "What Omega = 0.8 keeps of the warm-up model's test pixels (the teachers at the semi stage's start)."
+    "What Omega = 0.8 keeps of the warm-up model's test pixels (the semi stage's teachers)."
     pt = res['families']['threshold']['points'].get('None', {})
     if not pt.get('run') or 'warmup' not in pt.get('reliability', {}): return ''
     t = threshold_split(pt['reliability']['warmup'])
@@ -670,11 +753,13 @@ def threshold_sentence(res: dict) -> str:
             f"{t['wrong_kept']:.1f} % of those are wrong by more than 3 px, against "
             f"{t['wrong_dropped']:.1f} % of the pixels the threshold drops.")
 
+# %% ../nbs/95_claim.ipynb #1bd8a1a4
 def round2_not_run(res: dict) -> list:
     "The registered round-2 points that have not finished with every seed: [(family, point, done)]."
     return [(n, v, p['seeds_done']) for n, f in res['families'].items()
             for v, p in f['points'].items() if not p['run']]
 
+# %% ../nbs/95_claim.ipynb #59bb4499
 def round2_markdown(res: dict) -> str:
     "Round 2's report: a sentence and a table per family (primary endpoint), then >3 px."
     out = [f"Round 2, {REGIME_LABELS[res['regime']].lower()}, {len(res['seeds'])} seeds, "
@@ -685,7 +770,8 @@ def round2_markdown(res: dict) -> str:
         out += [round2_sentence(name, fam), '', round2_table(fam), '',
                 f'Secondary, {ENDPOINTS["branch_out3"]}:', '', round2_table(fam, 'branch_out3'), '']
         t = round2_teachers(fam)
-        if t: out += ['The final branches as teachers, on the unlabelled pairs (hidden GT):', '', t, '']
+        if t: out += ['The final branches as teachers, on the unlabelled pairs (hidden GT):', '', t,
+                      '']
         if name == 'threshold' and threshold_sentence(res): out += [threshold_sentence(res), '']
     cmds = sorted({c for f in res['families'].values() for p in f['points'].values()
                    for c in p.get('commands', [])})
@@ -695,27 +781,31 @@ def round2_markdown(res: dict) -> str:
     if todo: out += ['Registered and not run yet (reported as not run, never from fewer seeds): ' +
                      '; '.join(f"{ROUND2_LABELS[n].split(':')[0].lower()}, "
                                f"{_POINT[res['families'][n]['key']].format(v)} ({d} of "
-                               f"{len(res['seeds'])} seeds finished)" for n, v, d in todo) + '.', '']
+                               f"{len(res['seeds'])} seeds finished)" for n, v, d in todo)
+                     + '.', '']
     if cmds: out.append(f"Code {', '.join(c[:10] for c in commits)}; commands: "
                         + '; '.join(f'`{c}`' for c in cmds) + '.')
     return '\n'.join(out)
 
-# %% ../nbs/95_claim.ipynb #da8c29ef
+# %% ../nbs/95_claim.ipynb #1bae8cf6
 def _round1_done(runs, regime) -> bool:
     "Whether every seed folder of `regime` has round 1's arms: its family and the dual branch."
     files = list(Path(runs, regime).glob('seed-*/scores.json'))
     need = {*FAMILIES['controls'], REFERENCE}
     return bool(files) and all(need <= set(json.loads(f.read_text())['arms']) for f in files)
 
+# %% ../nbs/95_claim.ipynb #b8794501
 def _round2_started(runs, regime) -> bool:
     "Whether `runs` holds any round-2 point or arm of `regime`."
-    extra = [a for fam in ROUND2.values() for a in (*fam[3], fam[4]) if a not in (*FAMILIES['controls'],
-                                                                                REFERENCE)]
+    extra = [a for fam in ROUND2.values() for a in (*fam[3], fam[4])
+             if a not in (*FAMILIES['controls'], REFERENCE)]
     seeds = list(Path(runs, regime).glob('seed-*'))
     return any(list(d.glob('semi-*/scores.json')) or list(d.glob('labels-*/scores.json')) or
                ((d / 'scores.json').is_file() and
-                set(extra) & set(json.loads((d / 'scores.json').read_text())['arms'])) for d in seeds)
+                set(extra) & set(json.loads((d / 'scores.json').read_text())['arms']))
+               for d in seeds)
 
+# %% ../nbs/95_claim.ipynb #6fbc59b3
 def write_results(runs, out) -> list:
     "Round 1 of every regime whose runs are complete, round 2 if started; README.md and summary.md."
     out, done = Path(out), []
@@ -730,26 +820,32 @@ def write_results(runs, out) -> list:
     if not done: raise FileNotFoundError(f'{runs}: no finished seed of any regime')
     results = load_results(out)
     (out / 'README.md').write_text(report_markdown(results) + '\n')
-    (out / 'summary.md').write_text(readme_summary(results) + '\n')      # the README's and the demo's
+    (out / 'summary.md').write_text(readme_summary(results) + '\n')   # the README's and the demo's
     return done
 
+# %% ../nbs/95_claim.ipynb #393aab7c
 def load_results(folder=None) -> dict:
     "{regime: result dict} of the committed result files (experiments/claim by default)."
     import bsdual
-    folder = Path(bsdual.__file__).resolve().parents[1] / 'experiments' / 'claim' if folder is None else folder
+    root = Path(bsdual.__file__).resolve().parents[1]
+    folder = root / 'experiments' / 'claim' if folder is None else folder
     names = (*REGIMES, 'round2')
     return {r: json.loads((Path(folder) / f'{r}.json').read_text()) for r in names
             if (Path(folder) / f'{r}.json').is_file()}
 
+# %% ../nbs/95_claim.ipynb #acdd3d3d
 def report_markdown(results: dict) -> str:
     "experiments/claim/README.md: the protocol's pointer and every regime's report."
     head = ['# The dual branch\'s claim: results', '',
-            'Generated by `python -m bsdual.claim collect` from the runs of `python -m bsdual.claim run`',
-            '(protocol: lesson 15, first section). Do not edit: every number comes from the JSON files',
+            'Generated by `python -m bsdual.claim collect` from the runs of '
+            '`python -m bsdual.claim run`',
+            '(protocol: lesson 15, first section). Do not edit: every number comes from the JSON '
+            'files',
             'beside this one.']
     body = [x for r in results if r in REGIMES
             for x in ('', f'## {REGIME_LABELS[r]}', '', results_markdown(results[r]))]
-    if 'round2' in results: body += ['', '## Round 2 (in-domain)', '', round2_markdown(results['round2'])]
+    if 'round2' in results:
+        body += ['', '## Round 2 (in-domain)', '', round2_markdown(results['round2'])]
     return '\n'.join(head + body)
 
 # %% ../nbs/95_claim.ipynb #40b6434e
@@ -761,7 +857,8 @@ def claim_parser() -> argparse.ArgumentParser:
     r.add_argument('--regime', required=True, choices=tuple(REGIMES))
     r.add_argument('--seeds', required=True, help='e.g. 0-7 or 0,2,4')
     r.add_argument('--arms', default=','.join(ARMS), help=f'comma list of {", ".join(ARMS)}')
-    r.add_argument('--semi-epochs', type=int, default=None, help='semi stage length [the preset\'s]')
+    r.add_argument('--semi-epochs', type=int, default=None,
+                   help='semi stage length [the preset\'s]')
     r.add_argument('--labels', type=int, default=None, help='labelled pairs [the preset\'s]')
     r.add_argument('--out', default='runs/claim')
     r.add_argument('--progress', action='store_true')
@@ -774,6 +871,7 @@ def claim_parser() -> argparse.ArgumentParser:
     c.add_argument('--out', default='experiments/claim')
     return p
 
+# %% ../nbs/95_claim.ipynb #d54f5913
 def claim_main(argv=None) -> int:
     "`python -m bsdual.claim run ...`: one line per finished seed; exit 2 on a bad argument."
     p = claim_parser()
@@ -787,14 +885,16 @@ def claim_main(argv=None) -> int:
         except ValueError as e: p.error(str(e))
         for s in seeds:
             r = diagnose_seed(a.out, a.regime, s)
-            print(f"{a.regime} seed {s}: L_self/L_full {r['grad_at_start']['ratio']:.3f}", flush=True)
+            print(f"{a.regime} seed {s}: L_self/L_full {r['grad_at_start']['ratio']:.3f}",
+                  flush=True)
         return 0
     arms = [x.strip() for x in a.arms.split(',') if x.strip()]
     bad = [x for x in arms if x not in ARMS]
     if bad: p.error(f'--arms: unknown arm(s) {bad} (choose from {", ".join(ARMS)})')
     try: seeds, _ = parse_seeds(a.seeds), point_dir(a.semi_epochs, a.labels)
     except ValueError as e: p.error(str(e))
-    if a.labels is not None and a.labels < 1: p.error(f'--labels: {a.labels}: must be at least 1')
+    if a.labels is not None and a.labels < 1:
+        p.error(f'--labels: {a.labels}: must be at least 1')
     for s in seeds:
         res = run_seed(a.out, a.regime, s, arms, a.semi_epochs, a.progress, labels=a.labels)
         print(f"{a.regime} seed {s}: {res['seconds']:.0f} s", flush=True)

@@ -12,35 +12,46 @@ __all__ = ['COMMANDS', 'presets_main', 'main']
 
 # %% ../nbs/16_cli.ipynb #192deb15
 COMMANDS = {
-    'train':    ('bsdual.train', 'train_main', 'pre-train, warm up and semi-supervise a dual-branch model'),
-    'predict':  ('bsdual.predict', 'predict_main', 'disparity, confidence, depth and point cloud for stereo pairs'),
-    'evaluate': ('bsdual.predict', 'evaluate_main', "a dataset's table for a checkpoint or a baseline (sgm, stereo-ucl)"),
-    'demo':     ('bsdual.experiments', 'demo_main', 'the CPU demo: SGM vs supervised vs semi-supervised on synthetic data'),
+    'train':    ('bsdual.train', 'train_main',
+                 'pre-train, warm up and semi-supervise a dual-branch model'),
+    'predict':  ('bsdual.predict', 'predict_main',
+                 'disparity, confidence, depth and point cloud for stereo pairs'),
+    'evaluate': ('bsdual.predict', 'evaluate_main',
+                 "a dataset's table for a checkpoint or a baseline (sgm, stereo-ucl)"),
+    'demo':     ('bsdual.experiments', 'demo_main',
+                 'the CPU demo: SGM vs supervised vs semi-supervised on synthetic data'),
     'presets':  ('bsdual.cli', 'presets_main', 'list the presets of settings.ini, or show one'),
-    'convert':  ('bsdual.authors', 'convert_main', "the authors' released .ckpt -> a bsdual checkpoint"),
+    'convert':  ('bsdual.authors', 'convert_main',
+                 "the authors' released .ckpt -> a bsdual checkpoint"),
     'models':   ('bsdual.owndata', 'models_main', 'registered models, their cards; register one'),
     'frames':   ('bsdual.owndata', 'frames_main', 'a stereo video as a folder of pairs'),
     'rectify':  ('bsdual.owndata', 'rectify_main', 'rectify pairs with a stereo calibration'),
     'adapt':    ('bsdual.owndata', 'adapt_main', 'label-free adaptation to your pairs/video'),
-    'general':  ('bsdual.general', 'general_main', 'the bundled model: build it, compare it, adaptation study'),
+    'general':  ('bsdual.general', 'general_main',
+                 'the bundled model: build it, compare it, adaptation study'),
 }
 
 def _usage() -> str:
     "The top-level help text."
-    lines = ['usage: bsdual COMMAND [options]   (bsdual COMMAND --help for its options)', '', 'commands:']
+    lines = ['usage: bsdual COMMAND [options]   (bsdual COMMAND --help for its options)', '',
+             'commands:']
     lines += [f'  {k:9s} {v[2]}' for k, v in COMMANDS.items()]
     return '\n'.join(lines)
 
+# %% ../nbs/16_cli.ipynb #6d9fc130
 def presets_main(argv=None) -> int:
     "`bsdual presets [NAME]`: list the presets, or print every key of one."
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in ('-h', '--help'):
-        print('usage: bsdual presets [NAME]\n\nList the presets in settings.ini, or print every key of preset NAME.'); return 0
+        print('usage: bsdual presets [NAME]\n\n'
+              'List the presets in settings.ini, or print every key of preset NAME.'); return 0
     if not argv:
-        print(f'presets in {settings_path()}:'); print('\n'.join('  ' + p for p in list_presets())); return 0
+        print(f'presets in {settings_path()}:'); print('\n'.join('  ' + p for p in list_presets()))
+        return 0
     for k, v in load_preset(argv[0]).to_dict().items(): print(f'{k} = {v}')
     return 0
 
+# %% ../nbs/16_cli.ipynb #f7478b9d
 def main(argv=None) -> int:
     "Entry point of the `bsdual` console script."
     argv = list(sys.argv[1:] if argv is None else argv)

@@ -20,9 +20,10 @@ def _f(default, help):
     "A dataclass field with a help text."
     return field(default=default, metadata={'help': help})
 
+# %% ../nbs/00_config.ipynb #c12cfef2
 @dataclass(frozen=True)
-class Config:
-    "One experiment preset (a section of `settings.ini`), immutable and typed."
+class _Training:
+    "The name, geometry, optimiser and loss keys of a preset."
     name: str = _f('paper', 'preset name')
     # geometry and data
     max_disp: int = _f(192, 'maximum disparity S (multiple of 16)')
@@ -33,13 +34,21 @@ class Config:
     lr: float = _f(1e-3, 'Adam learning rate at the start of each stage')
     beta1: float = _f(0.9, 'Adam beta1')
     beta2: float = _f(0.999, 'Adam beta2')
-    lr_halvings_per_stage: int = _f(4, 'the lr is halved this many times per stage (every quarter: 4)')
+    lr_halvings_per_stage: int = _f(4, 'the lr is halved this many times per stage '
+                                    '(every quarter: 4)')
     # losses
     lambda_conf: float = _f(8.0, 'weight of L_conf in L_full (Eq. 15)')
-    conf_threshold: float = _f(3.0, 'px error under which a prediction is labelled confident (Eq. 11)')
+    conf_threshold: float = _f(
+        3.0, 'px error under which a prediction is labelled confident (Eq. 11)')
     value_alpha: bool = _f(True, 'weight L_value by alpha = Dgt / max(Dgt) (Eq. 13)')
+
+# %% ../nbs/00_config.ipynb #b00865f3
+@dataclass(frozen=True)
+class _Network(_Training):
+    "The network keys of a preset: DEnet and Confnet (Table I), their variants and fast path."
     # DEnet (Table I)
-    stage_channels: tuple[int, ...] = _f((32, 64, 128, 128), 'widths of the four residual 2D stages')
+    stage_channels: tuple[int, ...] = _f((32, 64, 128, 128),
+                                         'widths of the four residual 2D stages')
     stage_blocks: tuple[int, ...] = _f((3, 16, 3, 3), 'residual blocks in each 2D stage')
     concat_channels: int = _f(12, 'channels of each compressed feature map in C_concat (Eq. 1)')
     groups: int = _f(40, 'correlation groups N_g of C_group (Eq. 2)')
@@ -50,24 +59,34 @@ class Config:
     confnet_channels: int = _f(0, 'hidden width of Confnet; 0 means S/3 (Table I)')
     confnet_input: str = _f('nll', "Confnet's input: 'nll' = -log P, the cost without its free "
                             "per-pixel offset; 'cost' = the raw C (the authors' release)")
-    confnet_init: str = _f('neutral', "Confnet's last layer at start: 'neutral' (small random weights, "
-                           "zero bias: K = 0.5 in both branches) or 'default' (PyTorch's init)")
+    confnet_init: str = _f('neutral', "Confnet's last layer at start: 'neutral' (small random "
+                           "weights, zero bias: K = 0.5 in both branches) or 'default' "
+                           "(PyTorch's init)")
     cost_head: str = _f('table1', "cost head after each U-Net: 'table1' = one conv3d (Table I); "
                         "'release' = conv3d+BN+ReLU, conv3d (the authors' release)")
     arch: str = _f('bsdual', "network: bsdual (this project's DEnet + Confnet) or release "
                              "(the authors' released network, bsdual.authors)")
-    input_mean: tuple[float, ...] = _f((0.0, 0.0, 0.0), 'RGB mean subtracted from the [0, 1] images '
-                                       'inside the network (arch=release: ImageNet)')
-    input_std: tuple[float, ...] = _f((1.0, 1.0, 1.0), 'RGB std dividing them (arch=release: ImageNet)')
-    recompute_features: bool = _f(False, 'training: recompute the 2D features and C_feat in backward instead of storing them (less memory, slower)')
-    fast: bool = _f(True, 'the fast path of appendix 90 (lean BN+ReLU, recomputation, fused heads in training, '
-                    'BN folded at inference; the same weights and numbers); false: the plain modules of lessons 03-06')
+    input_mean: tuple[float, ...] = _f((0.0, 0.0, 0.0), 'RGB mean subtracted from the [0, 1] '
+                                       'images inside the network (arch=release: ImageNet)')
+    input_std: tuple[float, ...] = _f((1.0, 1.0, 1.0), 'RGB std dividing them '
+                                      '(arch=release: ImageNet)')
+    recompute_features: bool = _f(False, 'training: recompute the 2D features and C_feat in '
+                                  'backward instead of storing them (less memory, slower)')
+    fast: bool = _f(True, 'the fast path of appendix 90 (lean BN+ReLU, recomputation, fused heads '
+                    'in training, BN folded at inference; the same weights and numbers); false: '
+                    'the plain modules of lessons 03-06')
     cpu_heap: str = _f('retain', "CPU runs: 'retain' keeps freed large blocks in the process "
                        "for reuse (glibc; faster steps, higher peak memory; appendix 90) or "
                        "'system' (malloc as is)")
+
+# %% ../nbs/00_config.ipynb #57337ca2
+@dataclass(frozen=True)
+class _Supervision(_Network):
+    "The supervision keys of a preset: deep supervision, APS and ACS, their ablations and controls."
     # deep supervision
     deep_supervision: bool = _f(True, 'supervise every training head (else only the last)')
-    value_weights: tuple[float, ...] = _f((0.5, 0.5, 0.7, 1.0), 'L_value weights of the 4 training heads')
+    value_weights: tuple[float, ...] = _f((0.5, 0.5, 0.7, 1.0),
+                                          'L_value weights of the 4 training heads')
     dist_weights: tuple[float, ...] = _f((0.5, 0.7, 1.0), 'L_dist weights of the 3 U-Net heads')
     conf_weights: tuple[float, ...] = _f((0.5, 0.7, 1.0), 'L_conf weights of the 3 U-Net heads')
     # self-supervision and ablations
@@ -78,13 +97,21 @@ class Config:
     bidirectional: bool = _f(True, 'both A->B and B->A (False: A->B only)')
     dist_loss: bool = _f(True, 'use L_dist (joint DEnet+Confnet training; False: separate)')
     # controls of the semi-supervised claim (lesson 15): not in the paper
-    teacher: str = _f('other', "who teaches a branch in L_self: 'other' (the other branch: the paper) or "
-                      "'ema' (its own exponential moving average: the mean-teacher control)")
+    teacher: str = _f('other', "who teaches a branch in L_self: 'other' (the other branch: the "
+                      "paper) or 'ema' (its own exponential moving average: the mean-teacher "
+                      "control)")
     ema_decay: float = _f(0.99, "teacher = 'ema': weight of the old teacher in each step's average")
-    unlabelled_bn: bool = _f(False, 'with aps and acs off: forward the unlabelled batches in train mode, '
-                             'no loss, so BN statistics see them as the dual branch does (AdaBN control)')
-    pseudo_threshold: float = _f(0.0, "Omega: a pseudo-label counts only where its teacher's K >= Omega "
-                                 "(0: off, as in the paper's text; 0.8: its source's mask M_a)")
+    unlabelled_bn: bool = _f(False, 'with aps and acs off: forward the unlabelled batches in train '
+                             'mode, no loss, so BN statistics see them as the dual branch does '
+                             '(AdaBN control)')
+    pseudo_threshold: float = _f(0.0, "Omega: a pseudo-label counts only where its teacher's K >= "
+                                 "Omega (0: off, as in the paper's text; 0.8: its source's mask "
+                                 "M_a)")
+
+# %% ../nbs/00_config.ipynb #e6341274
+@dataclass(frozen=True)
+class _Data(_Supervision):
+    "The data keys of a preset: reflective mask, augmentation, protocol and synthetic data."
     # reflective mask
     mask_reflective: bool = _f(True, 'mask reflective pixels out of every loss')
     reflect_sat: float = _f(0.1, 'reflective if HSV saturation is below this ...')
@@ -105,20 +132,29 @@ class Config:
     synth_unlabelled: int = _f(200, 'unlabelled synthetic training pairs')
     synth_val: int = _f(10, 'synthetic validation pairs')
     synth_test: int = _f(10, 'synthetic test pairs')
-    synth_pretrain: int = _f(200, 'labelled synthetic pairs standing in for SceneFlow in pre-training')
-    synth_label_domain: str = _f('endoscopic', "domain of the labelled training pairs: 'endoscopic' (the "
-                                 "target's), 'shapes' (FlyingShapes: labels from another domain only) or "
-                                 "'general' (the mix of synth_pretrain_domain = general)")
-    synth_pretrain_domain: str = _f('shapes', "pre-training pairs: 'shapes' (FlyingShapes, the SceneFlow "
-                                    "stand-in) or 'general' (natural-texture shapes + endoscopic "
-                                    "scenes, bsdual.general)")
+    synth_pretrain: int = _f(200, 'labelled synthetic pairs standing in for SceneFlow in '
+                             'pre-training')
+    synth_label_domain: str = _f('endoscopic', "domain of the labelled training pairs: "
+                                 "'endoscopic' (the target's), 'shapes' (FlyingShapes: labels "
+                                 "from another domain only) or 'general' (the mix of "
+                                 "synth_pretrain_domain = general)")
+    synth_pretrain_domain: str = _f('shapes', "pre-training pairs: 'shapes' (FlyingShapes, the "
+                                    "SceneFlow stand-in) or 'general' (natural-texture shapes + "
+                                    "endoscopic scenes, bsdual.general)")
+
+# %% ../nbs/00_config.ipynb #611f117a
+@dataclass(frozen=True)
+class Config(_Data):
+    "One experiment preset (a section of `settings.ini`), immutable and typed."
     # bookkeeping
     seed: int = _f(0, 'global random seed')
     checkpoint_every: int = _f(500, 'write a checkpoint every N optimiser steps')
-    val_every: int = _f(0, 'validate (and log SCU) every N epochs; 0: about 10 times per stage, and always at its end')
+    val_every: int = _f(0, 'validate (and log SCU) every N epochs; 0: about 10 times per stage, '
+                        'and always at its end')
     num_workers: int = _f(2, 'DataLoader worker processes')
-    precision: str = _f('auto', 'auto | fp32 | bf16 | fp16 (lesson 91); auto: bfloat16 on a CPU with '
-                        'AMX or AVX512-BF16 (detected), float32 on other CPUs, bf16 (else fp16) on CUDA')
+    precision: str = _f('auto', 'auto | fp32 | bf16 | fp16 (lesson 91); auto: bfloat16 on a CPU '
+                        'with AMX or AVX512-BF16 (detected), float32 on other CPUs, bf16 (else '
+                        'fp16) on CUDA')
 
     @property
     def feature_channels(self) -> int:
@@ -132,7 +168,8 @@ class Config:
 
     def to_dict(self) -> dict:
         "Plain-dict form (JSON-friendly), e.g. for checkpoints."
-        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v) for f in fields(self)}
+        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v)
+                for f in fields(self)}
 
     @classmethod
     def from_dict(cls, d: dict, source: str = 'config dict') -> 'Config':
@@ -145,16 +182,17 @@ class Config:
         "A copy with some keys changed (validated)."
         return validate(replace(self, **{k: parse_value(k, v) for k, v in kw.items()}))
 
-# %% ../nbs/00_config.ipynb #a17c0002
+# %% ../nbs/00_config.ipynb #4952fed3
 import importlib
 
-ARCHS = {'bsdual': None, 'release': 'bsdual.authors'}   # arch -> module building it (None: built in)
+ARCHS = {'bsdual': None, 'release': 'bsdual.authors'}  # arch -> module building it (None: built in)
 
 def arch_module(arch: str):
     "The module implementing `arch` (imported on first use), or None for the built-in 'bsdual'."
     if arch not in ARCHS: raise ConfigError(f"unknown arch {arch!r} (known: {', '.join(ARCHS)})")
     return importlib.import_module(ARCHS[arch]) if ARCHS[arch] else None
 
+# %% ../nbs/00_config.ipynb #a17c0002
 def convert_foreign(ck, path):
     "A bsdual checkpoint dict converted from a foreign checkpoint `ck` read from `path`, or None."
     for mod in filter(None, ARCHS.values()):
@@ -169,6 +207,7 @@ class ConfigError(ValueError):
 _TYPES = typing.get_type_hints(Config)
 _TRUE, _FALSE = {'1', 'true', 'yes', 'on'}, {'0', 'false', 'no', 'off'}
 
+# %% ../nbs/00_config.ipynb #92fa1f36
 def _parse(tp, v):
     "Convert `v` (usually a string) to the type `tp`."
     if tp is bool:
@@ -179,118 +218,188 @@ def _parse(tp, v):
         raise ValueError(f'expected true/false, got {v!r}')
     if typing.get_origin(tp) is tuple:
         et = typing.get_args(tp)[0]
-        items = v if isinstance(v, (list, tuple)) else [x for x in str(v).replace(' ', '').split(',') if x]
+        items = (v if isinstance(v, (list, tuple))
+                 else [x for x in str(v).replace(' ', '').split(',') if x])
         return tuple(_parse(et, x) for x in items)
     if tp is int:
-        if isinstance(v, bool) or (isinstance(v, float) and not v.is_integer()): raise ValueError(f'expected an integer, got {v!r}')
+        if isinstance(v, bool) or (isinstance(v, float) and not v.is_integer()):
+            raise ValueError(f'expected an integer, got {v!r}')
         return int(str(v).strip()) if isinstance(v, str) else int(v)
     if tp is float: return float(v)
     return str(v)
 
+# %% ../nbs/00_config.ipynb #67021a8c
 def parse_value(key: str, value, source: str = 'override'):
     "Parse `value` for config `key`; errors name the key and `source`."
-    if key not in _TYPES: raise ConfigError(f'{source}: unknown key {key!r} (known: {", ".join(sorted(_TYPES))})')
+    if key not in _TYPES:
+        raise ConfigError(f'{source}: unknown key {key!r} (known: {", ".join(sorted(_TYPES))})')
     try: return _parse(_TYPES[key], value)
-    except (TypeError, ValueError) as e: raise ConfigError(f'{source}: bad value for {key!r}: {e}') from None
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f'{source}: bad value for {key!r}: {e}') from None
 
-# %% ../nbs/00_config.ipynb #92fa1f36
+# %% ../nbs/00_config.ipynb #29984370
 def _check(ok, key, msg, source):
     "Raise a `ConfigError` naming `key` and `source` unless `ok`."
     if not ok: raise ConfigError(f'{source}: bad value for {key!r}: {msg}')
 
-def validate(c: Config, source: str = 'override') -> Config:
-    "Check the constraints the model and the schedule rely on; return `c`."
-    for k in ('max_disp', 'crop_h', 'crop_w'): _check(getattr(c, k) > 0 and getattr(c, k) % 16 == 0, k, f'{getattr(c, k)} must be a positive multiple of 16', source)
-    for k in ('batch_size', 'concat_channels', 'groups', 'channels_3d', 'n_unets', 'attention_reduction', 'lr_halvings_per_stage', 'unlabelled_per_labelled', 'checkpoint_every'):
+# %% ../nbs/00_config.ipynb #64c79659
+def _check_sizes(c: Config, source: str):
+    "Check the sizes and counts: multiples of 16, at least 1 or at least 0."
+    for k in ('max_disp', 'crop_h', 'crop_w'):
+        _check(getattr(c, k) > 0 and getattr(c, k) % 16 == 0, k,
+               f'{getattr(c, k)} must be a positive multiple of 16', source)
+    for k in ('batch_size', 'concat_channels', 'groups', 'channels_3d', 'n_unets',
+              'attention_reduction', 'lr_halvings_per_stage', 'unlabelled_per_labelled',
+              'checkpoint_every'):
         _check(getattr(c, k) >= 1, k, f'{getattr(c, k)} must be >= 1', source)
-    _check(c.synth_h >= c.crop_h and c.synth_w >= c.crop_w, 'synth_h', f'synthetic size {c.synth_h}x{c.synth_w} must be >= the crop {c.crop_h}x{c.crop_w}', source)
-    for k in ('synth_labelled', 'synth_unlabelled', 'synth_val', 'synth_test', 'synth_pretrain'): _check(getattr(c, k) >= 1, k, 'must be >= 1', source)
-    for k in ('pretrain_epochs', 'warmup_epochs', 'semi_epochs', 'num_workers', 'confnet_channels', 'seed', 'val_every'):
+    _check(c.synth_h >= c.crop_h and c.synth_w >= c.crop_w, 'synth_h',
+           f'synthetic size {c.synth_h}x{c.synth_w} must be >= the crop {c.crop_h}x{c.crop_w}',
+           source)
+    for k in ('synth_labelled', 'synth_unlabelled', 'synth_val', 'synth_test', 'synth_pretrain'):
+        _check(getattr(c, k) >= 1, k, 'must be >= 1', source)
+    for k in ('pretrain_epochs', 'warmup_epochs', 'semi_epochs', 'num_workers', 'confnet_channels',
+              'seed', 'val_every'):
         _check(getattr(c, k) >= 0, k, f'{getattr(c, k)} must be >= 0', source)
-    _check(len(c.stage_channels) == 4 and min(c.stage_channels) > 0, 'stage_channels', 'four positive widths', source)
-    _check(len(c.stage_blocks) == 4 and min(c.stage_blocks) > 0, 'stage_blocks', 'four positive counts', source)
-    _check(c.feature_channels % c.groups == 0, 'groups', f'{c.groups} must divide the {c.feature_channels} feature channels', source)
-    _check(c.channels_3d % c.attention_reduction == 0, 'attention_reduction', f'must divide channels_3d={c.channels_3d}', source)
-    _check(len(c.value_weights) == c.n_unets + 1, 'value_weights', f'needs {c.n_unets + 1} weights (one per training head)', source)
-    for k in ('dist_weights', 'conf_weights'): _check(len(getattr(c, k)) == c.n_unets, k, f'needs {c.n_unets} weights (one per U-Net head)', source)
+
+# %% ../nbs/00_config.ipynb #df131c13
+def _check_network(c: Config, source: str):
+    "Check the widths, groups and per-head weights that the network relies on."
+    _check(len(c.stage_channels) == 4 and min(c.stage_channels) > 0, 'stage_channels',
+           'four positive widths', source)
+    _check(len(c.stage_blocks) == 4 and min(c.stage_blocks) > 0, 'stage_blocks',
+           'four positive counts', source)
+    _check(c.feature_channels % c.groups == 0, 'groups',
+           f'{c.groups} must divide the {c.feature_channels} feature channels', source)
+    _check(c.channels_3d % c.attention_reduction == 0, 'attention_reduction',
+           f'must divide channels_3d={c.channels_3d}', source)
+    _check(len(c.value_weights) == c.n_unets + 1, 'value_weights',
+           f'needs {c.n_unets + 1} weights (one per training head)', source)
+    for k in ('dist_weights', 'conf_weights'):
+        _check(len(getattr(c, k)) == c.n_unets, k,
+               f'needs {c.n_unets} weights (one per U-Net head)', source)
+
+# %% ../nbs/00_config.ipynb #dd9ea97c
+def _check_training(c: Config, source: str):
+    "Check the learning rate, the Confnet choices and the teacher keys."
     _check(c.lr > 0, 'lr', 'must be > 0', source)
-    _check(c.confnet_input in ('nll', 'cost'), 'confnet_input', f"{c.confnet_input!r}: choose nll or cost", source)
-    _check(c.confnet_init in ('default', 'neutral'), 'confnet_init', f"{c.confnet_init!r}: choose default or neutral", source)
+    _check(c.confnet_input in ('nll', 'cost'), 'confnet_input',
+           f"{c.confnet_input!r}: choose nll or cost", source)
+    _check(c.confnet_init in ('default', 'neutral'), 'confnet_init',
+           f"{c.confnet_init!r}: choose default or neutral", source)
     _check(c.teacher in ('other', 'ema'), 'teacher', f"{c.teacher!r}: choose other or ema", source)
     _check(0.0 <= c.ema_decay < 1.0, 'ema_decay', f'{c.ema_decay}: must be in [0, 1)', source)
     _check(0.0 <= c.pseudo_threshold < 1.0, 'pseudo_threshold',
            f'{c.pseudo_threshold}: must be in [0, 1)', source)
+
+# %% ../nbs/00_config.ipynb #9d8b54d4
+def _check_options(c: Config, source: str):
+    "Check the named choices and the [0, 1) ranges of the remaining keys."
     _check(c.cpu_heap in ('retain', 'system'), 'cpu_heap',
            f"{c.cpu_heap!r}: choose retain or system", source)
-    _check(c.cost_head in ('table1', 'release'), 'cost_head', f"{c.cost_head!r}: choose table1 or release", source)
+    _check(c.cost_head in ('table1', 'release'), 'cost_head',
+           f"{c.cost_head!r}: choose table1 or release", source)
     _check(c.synth_label_domain in ('endoscopic', 'shapes', 'general'), 'synth_label_domain',
            f"{c.synth_label_domain!r}: choose endoscopic, shapes or general", source)
     _check(c.synth_pretrain_domain in ('shapes', 'general'), 'synth_pretrain_domain',
            f"{c.synth_pretrain_domain!r}: choose shapes or general", source)
-    for k in ('beta1', 'beta2', 'reflect_sat', 'reflect_val'): _check(0 <= getattr(c, k) < 1 or k.startswith('reflect') and getattr(c, k) <= 1, k, 'must lie in [0, 1)', source)
-    _check(c.lambda_conf >= 0 and c.conf_threshold > 0, 'conf_threshold', 'lambda_conf >= 0 and conf_threshold > 0', source)
-    _check(c.precision in PRECISIONS, 'precision', f'{c.precision!r}: choose {", ".join(PRECISIONS)}', source)
+    for k in ('beta1', 'beta2', 'reflect_sat', 'reflect_val'):
+        _check(0 <= getattr(c, k) < 1 or k.startswith('reflect') and getattr(c, k) <= 1, k,
+               'must lie in [0, 1)', source)
+    _check(c.lambda_conf >= 0 and c.conf_threshold > 0, 'conf_threshold',
+           'lambda_conf >= 0 and conf_threshold > 0', source)
+    _check(c.precision in PRECISIONS, 'precision',
+           f'{c.precision!r}: choose {", ".join(PRECISIONS)}', source)
+
+# %% ../nbs/00_config.ipynb #bd2bcc46
+def _check_input(c: Config, source: str):
+    "Check the architecture, the input normalisation and the augmentation ranges."
     _check(c.arch in ARCHS, 'arch', f"{c.arch!r} is not one of {', '.join(ARCHS)}", source)
-    for k in ('input_mean', 'input_std'): _check(len(getattr(c, k)) == 3, k, 'three numbers (R, G, B)', source)
+    for k in ('input_mean', 'input_std'):
+        _check(len(getattr(c, k)) == 3, k, 'three numbers (R, G, B)', source)
     _check(min(c.input_std) > 0, 'input_std', 'must be > 0', source)
-    _check(c.arch != 'bsdual' or (c.input_mean, c.input_std) == ((0.0,) * 3, (1.0,) * 3), 'input_mean',
-           'arch=bsdual reads [0, 1] RGB (0,0,0 and 1,1,1); normalisation is for arch=release', source)
+    _check(c.arch != 'bsdual' or (c.input_mean, c.input_std) == ((0.0,) * 3, (1.0,) * 3),
+           'input_mean',
+           'arch=bsdual reads [0, 1] RGB (0,0,0 and 1,1,1); normalisation is for arch=release',
+           source)
     for k in ('gamma_range', 'brightness_range'):
-        r = getattr(c, k); _check(len(r) == 2 and 0 < r[0] <= r[1], k, 'two numbers 0 < lo <= hi', source)
+        r = getattr(c, k)
+        _check(len(r) == 2 and 0 < r[0] <= r[1], k, 'two numbers 0 < lo <= hi', source)
+
+# %% ../nbs/00_config.ipynb #75b379d6
+def validate(c: Config, source: str = 'override') -> Config:
+    "Check the constraints the model and the schedule rely on; return `c`."
+    _check_sizes(c, source)
+    _check_network(c, source)
+    _check_training(c, source)
+    _check_options(c, source)
+    _check_input(c, source)
     return c
 
-# %% ../nbs/00_config.ipynb #67021a8c
+# %% ../nbs/00_config.ipynb #83587655
 def settings_path() -> Path:
     "The presets file: `$BSDUAL_SETTINGS` if set, else the `settings.ini` shipped with bsdual."
     if os.environ.get('BSDUAL_SETTINGS'): return Path(os.environ['BSDUAL_SETTINGS'])
     import bsdual
     return Path(bsdual.__file__).with_name('settings.ini')
 
+# %% ../nbs/00_config.ipynb #b181ff74
 def _read_ini(path: Path) -> configparser.ConfigParser:
     "Read `path` as INI (comments with '#')."
     if not path.is_file(): raise ConfigError(f'{path}: presets file not found')
     cp = configparser.ConfigParser(interpolation=None, inline_comment_prefixes=('#',))
     try: cp.read(path)
-    except configparser.Error as e: raise ConfigError(f'{path}: not a valid INI file: {e}') from None
+    except configparser.Error as e:
+        raise ConfigError(f'{path}: not a valid INI file: {e}') from None
     return cp
 
 def list_presets(path=None) -> list[str]:
     "Names of the presets in the settings file."
     return _read_ini(Path(path) if path else settings_path()).sections()
 
+# %% ../nbs/00_config.ipynb #67ef7e35
 def _raw_section(cp, name, path, seen=()):
     "Keys of preset `name`, following `base =` links."
-    if name not in cp: raise ConfigError(f'{path}: no preset [{name}] (have: {", ".join(cp.sections())})')
-    if name in seen: raise ConfigError(f'{path}: [{name}]: base chain loops ({" -> ".join(seen + (name,))})')
+    if name not in cp:
+        raise ConfigError(f'{path}: no preset [{name}] (have: {", ".join(cp.sections())})')
+    if name in seen:
+        raise ConfigError(f'{path}: [{name}]: base chain loops ({" -> ".join(seen + (name,))})')
     sec = dict(cp[name])
     base = sec.pop('base', None)
     return {**(_raw_section(cp, base, path, seen + (name,)) if base else {}), **sec}
 
+# %% ../nbs/00_config.ipynb #77306bc4
 def load_preset(name: str = 'tiny', path=None, **overrides) -> Config:
     "The preset `name` from `settings.ini` (or `path`), with keyword `overrides`."
     path = Path(path) if path else settings_path()
     raw = _raw_section(_read_ini(path), name, path)
     vals = {k: parse_value(k, v, f'{path}: [{name}]') for k, v in raw.items()}
     vals.update({k: parse_value(k, v) for k, v in overrides.items()})
-    return validate(Config(**{**vals, 'name': name}), f'{path}: [{name}]' if not overrides else f'{path}: [{name}] + overrides')
+    return validate(Config(**{**vals, 'name': name}),
+                    f'{path}: [{name}]' if not overrides else f'{path}: [{name}] + overrides')
 
 # %% ../nbs/00_config.ipynb #01561fcc
 def add_config_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     "Add `--preset`, `--settings` and one `--KEY VALUE` option per config key to `parser`."
     g = parser.add_argument_group('preset and overrides (settings.ini keys)')
-    g.add_argument('--preset', default='tiny', help='preset (section of settings.ini) [default: tiny]')
-    g.add_argument('--settings', default=None, help='presets file [default: $BSDUAL_SETTINGS or the bundled settings.ini]')
+    g.add_argument('--preset', default='tiny',
+                   help='preset (section of settings.ini) [default: tiny]')
+    g.add_argument('--settings', default=None,
+                   help='presets file [default: $BSDUAL_SETTINGS or the bundled settings.ini]')
     for f in fields(Config):
         if f.name == 'name': continue
         tp = _TYPES[f.name]
-        meta = 'N,N,...' if typing.get_origin(tp) is tuple else ('true|false' if tp is bool else tp.__name__.upper())
-        g.add_argument('--' + f.name.replace('_', '-'), dest='cfg_' + f.name, default=None, metavar=meta, help=f.metadata['help'])
+        meta = ('N,N,...' if typing.get_origin(tp) is tuple
+                else ('true|false' if tp is bool else tp.__name__.upper()))
+        g.add_argument('--' + f.name.replace('_', '-'), dest='cfg_' + f.name, default=None,
+                       metavar=meta, help=f.metadata['help'])
     return parser
 
+# %% ../nbs/00_config.ipynb #bc9b0bdc
 def overrides_from_args(args: argparse.Namespace) -> dict:
     "The config keys given on the command line."
     return {k[4:]: v for k, v in vars(args).items() if k.startswith('cfg_') and v is not None}
 
+# %% ../nbs/00_config.ipynb #292a63b8
 def config_from_args(args: argparse.Namespace) -> Config:
     "Load `--preset` from `--settings` with the command-line overrides."
     return load_preset(args.preset, args.settings, **overrides_from_args(args))

@@ -12,8 +12,8 @@ from .cost_volume import feature_volume
 from .precision import keep_float32
 
 # %% auto #0
-__all__ = ['conv_bn3d', 'deconv_bn3d', 'ResBlock3d', 'DisparityAttention', 'AttentionUNet3d', 'CostHead', 'interp_matrix',
-           'upsample_cost', 'disparity_probability', 'disparity_regression', 'head_outputs', 'DEnet', 'last_two_layers',
+__all__ = ['conv_bn3d', 'deconv_bn3d', 'ResBlock3d', 'DisparityAttention', 'AttentionUNet3d', 'CostHead', 'upsample_cost',
+           'disparity_probability', 'disparity_regression', 'head_outputs', 'DEnet', 'last_two_layers',
            'reset_last_layers']
 
 # %% ../nbs/05_denet.ipynb #2466fc1a
@@ -89,36 +89,10 @@ class CostHead(nn.Module):
         return self.net(x)
 
 # %% ../nbs/05_denet.ipynb #04e6367f
-def interp_matrix(n_out: int, n_in: int, device=None, dtype=torch.float32) -> torch.Tensor:
-    "1D linear interpolation as a matrix [n_out, n_in], as F.interpolate(align_corners=False)."
-    src = ((torch.arange(n_out, dtype=torch.float64) + 0.5) * (n_in / n_out) - 0.5).clamp(min=0)
-    i0 = src.floor().long().clamp(max=n_in - 1)
-    i1 = (i0 + 1).clamp(max=n_in - 1)
-    l1 = src - i0
-    A = torch.zeros(n_out, n_in, dtype=torch.float64)
-    A[torch.arange(n_out), i0] += 1 - l1
-    A[torch.arange(n_out), i1] += l1
-    return A.to(device=device, dtype=dtype)
-
-# %% ../nbs/05_denet.ipynb #ee323cee
 def upsample_cost(c: torch.Tensor, S: int, H: int, W: int) -> torch.Tensor:
-    "Trilinear upsampling of a head's cost [B, 1, S/4, H/4, W/4] to C [B, S, H, W] (channels_last)."
-    B = c.shape[0]
-    return _upsample_lastdim(c, *_interp(c, S, H, W)).view(B, H, W, S).permute(0, 3, 1, 2)
-
-# %% ../nbs/05_denet.ipynb #8ae4a72b
-def _interp(c, S, H, W):
-    "The three 1D interpolation matrices (disparity, rows, columns) for a [B, 1, d, h, w] cost."
-    d, h, w = c.shape[-3:]
-    kw = dict(device=c.device, dtype=c.dtype)
-    return interp_matrix(S, d, **kw), interp_matrix(H, h, **kw), interp_matrix(W, w, **kw)
-
-def _upsample_lastdim(c, A_s, A_h, A_w):
-    "Separable trilinear upsampling, disparity last: `[B, 1, d, h, w] -> [B, H*W, S]` (contiguous)."
-    B, _, d = c.shape[:3]
-    x = c[:, 0] @ A_w.T                                      # [B, d, h, W]
-    x = A_h @ x                                              # [B, d, H, W]
-    return x.reshape(B, d, -1).transpose(1, 2) @ A_s.T       # [B, H*W, S]
+    "Trilinear upsampling of a head's cost [B, 1, S/4, H/4, W/4] to C [B, S, H, W]."
+    C = F.interpolate(c, size=(S, H, W), mode='trilinear', align_corners=False)   # [B, 1, S, H, W]
+    return C[:, 0]                                                             # [B, S, H, W]
 
 # %% ../nbs/05_denet.ipynb #ddd3d572
 def disparity_probability(C: torch.Tensor) -> torch.Tensor:

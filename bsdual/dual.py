@@ -16,43 +16,43 @@ __all__ = ['pipeline_figure', 'seeded_branch', 'branch_from_pretrained', 'DualBr
 # %% ../nbs/09_dual.ipynb #7220e2c2
 def pipeline_figure():
     "The dual-branch pipeline, with the A -> B direction of APS and ACS and its stop-gradients."
-    import matplotlib.pyplot as plt; fig, ax = plt.subplots(figsize=(11, 5.2))
-    ax.set(xlim=(0, 13.2), ylim=(-0.5, 6.3)); ax.axis('off')
-    def box(x, y, t, c): ax.text(x, y, t, ha='center', va='center', fontsize=9,
+    import matplotlib.pyplot as plt; fig, ax = plt.subplots(figsize=(9.5, 6.4))
+    ax.set(xlim=(0, 9.5), ylim=(-0.85, 6.0)); ax.axis('off')       # data units ~ inches
+    def box(x, y, t, c): ax.text(x, y, t, ha='center', va='center', fontsize=11,
                                  bbox=dict(boxstyle='round,pad=0.35', fc=c, ec='0.3'))
-    def arrow(p, q, dashed=False, text=None, color='0.2', dy=0.18, rad=0.0):
+    def arrow(p, q, dashed=False, text=None, color='0.2', dy=0.2, rad=0.0):
         ax.annotate('', xy=q, xytext=p, arrowprops=dict(arrowstyle='-|>', lw=1.2, color=color,
                     ls=(0, (4, 3)) if dashed else '-', shrinkA=0, shrinkB=0,
                     connectionstyle=f'arc3,rad={rad}'))
-        if text: ax.text((p[0] + q[0]) / 2, (p[1] + q[1]) / 2 + dy, text, ha='center', fontsize=7.5,
+        if text: ax.text((p[0] + q[0]) / 2, (p[1] + q[1]) / 2 + dy, text, ha='center', fontsize=11,
                          color=color)
-    box(0.7, 3.0, '$I_l$, $I_r$', '#eeeeee')
-    for y, yk, b, col in ((4.4, 5.6, 'a', '#dbe9f6'), (1.6, 0.4, 'b', '#fde3cf')):
-        box(3.0, y, f'DEnet$_{b}$\n(features, cost volumes,\n3 attention U-Nets)', col)
-        box(5.7, y, f'$C_{b}$', col); box(7.6, y, f'$P_{b}$', col); box(9.5, y, f'$D_{b}$', col)
-        box(7.6, yk, f'Confnet$_{b}$', col); box(9.5, yk, f'$K_{b}$', col)
-        arrow((1.1, 3.0 + (y - 3.0) * 0.15), (1.75, y + (3.0 - y) * 0.25))
-        arrow((4.25, y), (5.4, y)); arrow((6.0, y), (7.3, y), text='softmax($-C$)')
-        arrow((7.9, y), (9.2, y), text='$\\sum_s s\\,P$')
-        arrow((5.9, y + (yk - y) * 0.25), (6.85, yk), dashed=True)
-        ax.text(5.55, (y + yk) / 2, '$-\\log P$,\ndetached', ha='right', va='center', fontsize=7.5)
-        arrow((8.35, yk), (9.2, yk))
-    box(11.9, 3.75, 'APS, A$\\to$B (Eq. 6)\n$K_a \\cdot$ smoothL1$(D_b - D_a)$', '#e5f5e0')
-    box(11.9, 2.25, 'ACS, A$\\to$B (Eq. 9)\nCE$(P_b,\\ $UG$(D_a, K_b))$', '#e5f5e0')
-    g = 'tab:green'; arrow((9.8, 4.45), (10.55, 3.95), dashed=True, color=g)  # D_a teacher -> APS
-    arrow((9.8, 5.55), (10.75, 4.05), dashed=True, color=g)                   # K_a -> APS
-    arrow((9.8, 4.35), (10.6, 2.5), dashed=True, color=g)                     # D_a teacher -> ACS
-    arrow((9.8, 1.7), (10.55, 3.5))                                           # D_b student -> APS
-    arrow((7.75, 1.3), (10.65, 2.0), rad=0.3)                                 # P_b student -> ACS
-    arrow((9.8, 0.5), (10.8, 1.95), dashed=True, color=g)                     # K_b -> ACS
-    ax.text(11.9, 1.2, 'B$\\to$A: the mirror image\n(teacher B, student A)', ha='center',
-            fontsize=8, color='0.3')
+    box(0.35, 3.0, '$I_l$, $I_r$', '#eeeeee')
+    for y, yk, b, col in ((4.3, 5.6, 'a', '#dbe9f6'), (1.7, 0.4, 'b', '#fde3cf')):
+        box(1.75, y, f'DEnet$_{b}$\n(features,\ncost volumes,\n3 attention\nU-Nets)', col)
+        box(3.3, y, f'$C_{b}$', col); box(5.05, y, f'$P_{b}$', col); box(6.3, y, f'$D_{b}$', col)
+        box(5.05, yk, f'Confnet$_{b}$', col); box(6.3, yk, f'$K_{b}$', col)
+        arrow((0.6, 3.0 + (y - 3.0) * 0.2), (1.0, y + (3.0 - y) * 0.4))
+        arrow((2.5, y), (3.05, y)); arrow((3.55, y), (4.8, y), text='softmax($-C$)')
+        arrow((5.3, y), (6.05, y), text='$\\sum_s s\\,P$')
+        arrow((3.45, y + (yk - y) * 0.2), (4.35, yk), dashed=True)
+        ax.text(3.4, (y + yk) / 2, '$-\\log P$,\ndetached', ha='right', va='center', fontsize=11)
+        arrow((5.75, yk), (6.05, yk))
+    box(8.25, 3.75, 'APS, A$\\to$B (Eq. 6)\n$K_a \\cdot$ smoothL1$(D_b - D_a)$', '#e5f5e0')
+    box(8.25, 2.25, 'ACS, A$\\to$B (Eq. 9)\nCE$(P_b,\\ $UG$(D_a, K_b))$', '#e5f5e0')
+    g = 'tab:green'; arrow((6.55, 4.35), (7.1, 3.95), dashed=True, color=g)  # D_a teacher -> APS
+    arrow((6.55, 5.55), (7.3, 4.05), dashed=True, color=g)                   # K_a -> APS
+    arrow((6.55, 4.2), (7.2, 2.55), dashed=True, color=g)                    # D_a teacher -> ACS
+    arrow((6.55, 1.75), (7.1, 3.5))                                          # D_b student -> APS
+    arrow((5.2, 1.45), (7.25, 1.95), rad=0.3)                                # P_b student -> ACS
+    arrow((6.55, 0.45), (7.4, 1.95), dashed=True, color=g)                   # K_b -> ACS
+    ax.text(8.25, 1.2, 'B$\\to$A: the mirror image\n(teacher B, student A)', ha='center',
+            va='center', fontsize=11, color='0.3')
     ax.plot([], [], '-', color='0.2', label='gradient flows back along it')
     ax.plot([], [], ls=(0, (4, 3)), color='0.2',
             label='detached: no gradient (Confnet input; teacher D, and K, in APS/ACS)')
-    ax.legend(loc='lower left', fontsize=7.5, frameon=False, bbox_to_anchor=(0.0, -0.07))
-    ax.set_title('BSDual-CNN: two branches (DEnet + Confnet each), '
-        'supervising each other on unlabelled pairs', fontsize=10); fig.tight_layout(); return fig
+    ax.legend(loc='lower left', fontsize=11, frameon=False, bbox_to_anchor=(0.0, 0.0))
+    ax.set_title('BSDual-CNN: two branches (DEnet + Confnet each),\nsupervising each other on '
+                 'unlabelled pairs', fontsize=12); fig.tight_layout(); return fig
 
 # %% ../nbs/09_dual.ipynb #e010642a
 def seeded_branch(cfg: Config, seed: int) -> Branch:

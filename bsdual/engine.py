@@ -28,6 +28,7 @@ __all__ = ['DATASETS', 'PLAIN', 'LOG_KEYS', 'TrainSetupError', 'IndexStream', 'E
 class TrainSetupError(ValueError):
     "A training run that cannot start (bad stages, paths, data, devices or resume state)."
 
+# %% ../nbs/92_engineering.ipynb #2c2b49cf
 def _mix(*key) -> int:
     "A deterministic 63-bit seed from integers."
     h = 0x9E3779B97F4A7C15 & (2 ** 63 - 1)
@@ -55,6 +56,7 @@ class IndexStream:
         return [(self.epoch0 + k // self.n, self.perm(k // self.n)[k % self.n])
                 for k in range(start, start + count)]
 
+# %% ../nbs/92_engineering.ipynb #fdfacb23
 class EpochItems(torch.utils.data.Dataset):
     "An AugmentedDataset addressed by (epoch, index) keys, so each item sets its own epoch."
     def __init__(self, ds): self.ds = ds
@@ -64,6 +66,7 @@ class EpochItems(torch.utils.data.Dataset):
         self.ds.set_epoch(e)
         return self.ds[i]
 
+# %% ../nbs/92_engineering.ipynb #69598100
 def shard_loader(ds, keys_per_batch, ctx, batch_size: int, num_workers: int = 0):
     "A DataLoader over (epoch, index) keys, one list per global batch, of this process's share."
     r, b = ctx.rank, batch_size // ctx.world
@@ -77,16 +80,23 @@ DATASETS = ('synthetic', 'scared', 'servct', 'kitti2012', 'eth3d', 'sceneflow', 
 
 def _open(name, root, split, labelled, cfg, what, **kw):
     "get_dataset with errors that say which option is wrong."
-    if name not in DATASETS: raise TrainSetupError(f'{what}: unknown dataset {name!r} (choose from {", ".join(DATASETS)})')
+    if name not in DATASETS:
+        raise TrainSetupError(f'{what}: unknown dataset {name!r} (choose from '
+                              f'{", ".join(DATASETS)})')
     if name != 'synthetic':
-        if root is None: raise TrainSetupError(f'{what} {name}: needs a root folder (--root / --unlabelled-root / --pretrain-root)')
+        if root is None:
+            raise TrainSetupError(f'{what} {name}: needs a root folder (--root / --unlabelled-root '
+                                  '/ --pretrain-root)')
         if not Path(root).exists(): raise FileNotFoundError(f'{what} {name}: {root} does not exist')
-    try: ds = get_dataset(name, root=None if name == 'synthetic' else str(root), split=split, labelled=labelled, cfg=cfg, **kw)
-    except FileNotFoundError as e: raise FileNotFoundError(f'{what} {name} ({split}): {e}') from None
+    try: ds = get_dataset(name, root=None if name == 'synthetic' else str(root), split=split,
+                          labelled=labelled, cfg=cfg, **kw)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f'{what} {name} ({split}): {e}') from None
     except ValueError as e: raise TrainSetupError(f'{what} {name} ({split}): {e}') from None
     if len(ds) == 0: raise TrainSetupError(f'{what} {name} ({split}) at {root}: no samples found')
     return ds
 
+# %% ../nbs/92_engineering.ipynb #4ade2e75
 @dataclass
 class RunData:
     "The datasets of a run (un-augmented); None where a stage does not need one."
@@ -95,14 +105,18 @@ class RunData:
     unlabelled: object = None
     val: object = None
 
-def make_data(cfg: Config, stages=('pretrain', 'warmup', 'semi'), data='synthetic', root=None, unlabelled_root=None,
-              pretrain_data='synthetic', pretrain_root=None, val_split='auto', fold=None,
-              unlabelled_data=None, unlabelled_kw=None) -> RunData:
+# %% ../nbs/92_engineering.ipynb #aa090646
+def make_data(cfg: Config, stages=('pretrain', 'warmup', 'semi'), data='synthetic', root=None,
+              unlabelled_root=None, pretrain_data='synthetic', pretrain_root=None,
+              val_split='auto', fold=None, unlabelled_data=None, unlabelled_kw=None) -> RunData:
     """Open (and check) every dataset the stages need; val_split 'auto' = 'val' for synthetic data,
     none otherwise; the unlabelled stream may be of another kind (`unlabelled_data`, `_kw`)."""
     r, kw = RunData(), ({} if fold is None else {'fold': int(fold)})
     if val_split == 'auto': val_split = 'val' if data == 'synthetic' else None
-    if 'pretrain' in stages: r.pretrain = _open(pretrain_data, pretrain_root, 'pretrain' if pretrain_data == 'synthetic' else 'train', True, cfg, '--pretrain-data')
+    if 'pretrain' in stages:
+        r.pretrain = _open(pretrain_data, pretrain_root,
+                           'pretrain' if pretrain_data == 'synthetic' else 'train', True, cfg,
+                           '--pretrain-data')
     if 'warmup' in stages or 'semi' in stages:
         r.labelled = _open(data, root, 'train', True, cfg, '--data', **kw)
         if val_split: r.val = _open(data, root, val_split, True, cfg, '--val-split', **kw)
@@ -130,20 +144,27 @@ class DistContext:
     @property
     def enabled(self) -> bool: return self.world > 1
 
+# %% ../nbs/92_engineering.ipynb #d456bbb8
 def resolve_device(device=None, local_rank: int = 0) -> torch.device:
-    "'auto'/None -> cuda:LOCAL_RANK if available else cpu; 'cuda' -> cuda:LOCAL_RANK; else as given."
+    ("'auto'/None -> cuda:LOCAL_RANK if available else cpu; 'cuda' -> cuda:LOCAL_RANK; else as "
+     "given.")
     name = 'auto' if device in (None, '') else str(device)
     if name == 'auto': name = 'cuda' if torch.cuda.is_available() else 'cpu'
     try: dev = torch.device(f'cuda:{local_rank}' if name == 'cuda' else name)
-    except (RuntimeError, ValueError) as e: raise TrainSetupError(f'--device: {device!r} is not a device ({e})') from None
-    if dev.type == 'cuda' and not torch.cuda.is_available(): raise TrainSetupError(f'--device {device}: CUDA is not available here')
+    except (RuntimeError, ValueError) as e:
+        raise TrainSetupError(f'--device: {device!r} is not a device ({e})') from None
+    if dev.type == 'cuda' and not torch.cuda.is_available():
+        raise TrainSetupError(f'--device {device}: CUDA is not available here')
     if dev.type == 'cuda' and (dev.index or 0) >= torch.cuda.device_count():
-        raise TrainSetupError(f'--device {device}: cuda:{dev.index} does not exist ({torch.cuda.device_count()} GPUs)')
+        raise TrainSetupError(f'--device {device}: cuda:{dev.index} does not exist '
+                              f'({torch.cuda.device_count()} GPUs)')
     return dev
 
+# %% ../nbs/92_engineering.ipynb #ce9eb5c9
 def setup_distributed(device=None) -> DistContext:
     "Join the torchrun process group (env://) when WORLD_SIZE > 1; else a single-process context."
-    world, rank, local = (int(os.environ.get(k, d)) for k, d in (('WORLD_SIZE', 1), ('RANK', 0), ('LOCAL_RANK', 0)))
+    world, rank, local = (int(os.environ.get(k, d))
+                          for k, d in (('WORLD_SIZE', 1), ('RANK', 0), ('LOCAL_RANK', 0)))
     dev = resolve_device(device, local)
     owns = False
     if world > 1:
@@ -154,7 +175,7 @@ def setup_distributed(device=None) -> DistContext:
         world, rank = dist.get_world_size(), dist.get_rank()
     return DistContext(rank, world, local, dev, owns)
 
-# %% ../nbs/92_engineering.ipynb #d456bbb8
+# %% ../nbs/92_engineering.ipynb #07f445a2
 class _AllReduceSum(torch.autograd.Function):
     "Differentiable sum over the processes: the gradient of a sum is the sum of the gradients."
     @staticmethod
@@ -166,13 +187,17 @@ class _AllReduceSum(torch.autograd.Function):
 
 def all_reduce(x): return _AllReduceSum.apply(x)
 
+# %% ../nbs/92_engineering.ipynb #5175a55e
 class DistBatchNorm(nn.modules.batchnorm._BatchNorm):
-    "BatchNorm whose training statistics are all-reduced over the process group (SyncBatchNorm for CPU/gloo)."
+    ("BatchNorm whose training statistics are all-reduced over the process group (SyncBatchNorm "
+     "for CPU/gloo).")
     def _check_input_dim(self, x):
-        if x.dim() < 2: raise ValueError(f'DistBatchNorm: expected at least 2D input, got {x.dim()}D')
+        if x.dim() < 2:
+            raise ValueError(f'DistBatchNorm: expected at least 2D input, got {x.dim()}D')
 
     def forward(self, x):
-        if not (self.training and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
+        if not (self.training and dist.is_available() and dist.is_initialized()
+                and dist.get_world_size() > 1):
             return super().forward(x)
         C, dims = x.shape[1], [0] + list(range(2, x.dim()))
         shape = [1, C] + [1] * (x.dim() - 2)
@@ -184,27 +209,36 @@ class DistBatchNorm(nn.modules.batchnorm._BatchNorm):
         if self.track_running_stats:
             with torch.no_grad():
                 self.num_batches_tracked += 1
-                m = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
+                m = (self.momentum if self.momentum is not None
+                     else 1.0 / float(self.num_batches_tracked))
                 self.running_mean.mul_(1 - m).add_(m * mean.detach())
                 self.running_var.mul_(1 - m).add_(m * var.detach() * n / (n - 1).clamp(min=1))
         y = (xf - mean.view(shape)) * torch.rsqrt(var.view(shape) + self.eps)
         if self.affine: y = y * self.weight.view(shape) + self.bias.view(shape)
         return y.to(x.dtype)
 
+# %% ../nbs/92_engineering.ipynb #325300a1
 def convert_batchnorm(module: nn.Module, device: torch.device) -> nn.Module:
-    "Every BatchNorm of `module` made synchronised: nn.SyncBatchNorm on CUDA, DistBatchNorm elsewhere."
+    ("Every BatchNorm of `module` made synchronised: nn.SyncBatchNorm on CUDA, DistBatchNorm "
+     "elsewhere.")
     if device.type == 'cuda': return nn.SyncBatchNorm.convert_sync_batchnorm(module)
     out = module
-    if isinstance(module, nn.modules.batchnorm._BatchNorm) and not isinstance(module, DistBatchNorm):
-        out = DistBatchNorm(module.num_features, module.eps, module.momentum, module.affine, module.track_running_stats)
+    if (isinstance(module, nn.modules.batchnorm._BatchNorm)
+            and not isinstance(module, DistBatchNorm)):
+        out = DistBatchNorm(module.num_features, module.eps, module.momentum, module.affine,
+                            module.track_running_stats)
         if module.affine: out.weight, out.bias = module.weight, module.bias
-        out.running_mean, out.running_var, out.num_batches_tracked = module.running_mean, module.running_var, module.num_batches_tracked
+        out.running_mean, out.running_var, out.num_batches_tracked = (
+            module.running_mean, module.running_var, module.num_batches_tracked)
         out.train(module.training)
-    for name, child in module.named_children(): out.add_module(name, convert_batchnorm(child, device))
+    for name, child in module.named_children():
+        out.add_module(name, convert_batchnorm(child, device))
     return out
 
+# %% ../nbs/92_engineering.ipynb #540d4a4f
 def allreduce_grads(params, world: int):
-    "Average the gradients of `params` over the processes (one flat all-reduce); None gradients stay None."
+    ("Average the gradients of `params` over the processes (one flat all-reduce); None gradients "
+     "stay None.")
     if world <= 1: return
     grads = [p.grad for p in params if p.grad is not None]
     if not grads: return
@@ -215,32 +249,37 @@ def allreduce_grads(params, world: int):
     for g in grads:
         g.copy_(flat[i:i + g.numel()].view_as(g)); i += g.numel()
 
+# %% ../nbs/92_engineering.ipynb #aa01c988
 def _allreduce_mean(values: list[float], ctx: DistContext) -> list[float]:
     "Mean of a list of floats over the processes."
     if not ctx.enabled or not values: return values
-    t = torch.tensor(values, dtype=torch.float64, device=ctx.device if ctx.device.type == 'cuda' else 'cpu')
+    t = torch.tensor(values, dtype=torch.float64,
+                     device=ctx.device if ctx.device.type == 'cuda' else 'cpu')
     dist.all_reduce(t)
     return (t / ctx.world).tolist()
 
+# %% ../nbs/92_engineering.ipynb #44e53d00
 def _allreduce_sum(t: torch.Tensor, ctx: DistContext) -> torch.Tensor:
     "Sum of a tensor over the processes."
     if ctx.enabled:
         t = t.to(ctx.device if ctx.device.type == 'cuda' else 'cpu'); dist.all_reduce(t)
     return t.cpu()
 
-# %% ../nbs/92_engineering.ipynb #ce9eb5c9
+# %% ../nbs/92_engineering.ipynb #ad58b3d2
 def data_parallel(model: nn.Module, ctx: DistContext):
-    "torch DDP around `model` on several processes (bucketed all-reduce overlapping backward), else None."
+    ("torch DDP around `model` on several processes (bucketed all-reduce overlapping backward), "
+     "else None.")
     if not ctx.enabled: return None
     ids = [ctx.device] if ctx.device.type == 'cuda' else None
     # BN statistics are synchronised by SyncBatchNorm / DistBatchNorm: no buffer broadcasts
     return nn.parallel.DistributedDataParallel(model, device_ids=ids, broadcast_buffers=False)
 
+# %% ../nbs/92_engineering.ipynb #feecf575
 def zero_touch(params) -> torch.Tensor:
     "0 x the sum of every parameter: gradient exactly 0 for each, so that every DDP hook fires."
     return sum(p.sum() for p in params if p.requires_grad) * 0.0
 
-# %% ../nbs/92_engineering.ipynb #07f445a2
+# %% ../nbs/92_engineering.ipynb #e0ef3544
 def distribute(model: nn.Module, ctx: DistContext, dtype=torch.float32):
     "`model` on the device; on several processes synchronised BatchNorm, rank 0's weights, and DDP."
     model = model.to(ctx.device, dtype)
@@ -249,19 +288,23 @@ def distribute(model: nn.Module, ctx: DistContext, dtype=torch.float32):
         for t in model.state_dict().values(): dist.broadcast(t, 0)   # weights and BN statistics
     return model, data_parallel(model, ctx)
 
+# %% ../nbs/92_engineering.ipynb #f46dd495
 def to_device(batch: dict, device, dtype=torch.float32) -> dict:
     "The tensors of a batch on `device`, floating-point ones as `dtype`; other entries unchanged."
     return {k: (v.to(device, dtype if v.is_floating_point() else None, non_blocking=True)
                 if torch.is_tensor(v) else v) for k, v in batch.items()}
 
+# %% ../nbs/92_engineering.ipynb #1c7042bf
 def barrier(ctx: DistContext):
     "Wait for every process (no-op on one)."
     if ctx.enabled: dist.barrier()
 
+# %% ../nbs/92_engineering.ipynb #735b832d
 def teardown(ctx: DistContext):
     "Leave the process group if this run created it."
     if ctx.owns_group and dist.is_initialized(): dist.destroy_process_group()
 
+# %% ../nbs/92_engineering.ipynb #511330b9
 class StepRunner:
     "How the parts of a step run: autocast (lesson 91), GradScaler, DDP's no_sync and zero_touch."
     def __init__(self, precision=None, scaler=None, ddp=None):
@@ -292,12 +335,14 @@ PLAIN = StepRunner()    # one process, float32: part() does nothing, backward() 
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils import _pytree as pytree
 
+# %% ../nbs/92_engineering.ipynb #0a109dbd
 class NonFiniteValue(RuntimeError):
     "A NaN or infinite output or gradient in a step: `what` ('output', 'gradient') and `term`."
     def __init__(self, what: str, term: str, value: str = 'nan'):
         super().__init__(f'non-finite {what} {term}')
         self.what, self.term, self.value = what, term, value
 
+# %% ../nbs/92_engineering.ipynb #4de292ed
 def _head_maps(out, branch: str = '') -> list:
     "(name, tensor) of every D and K in a model's outputs: heads [{...}], or one list per branch."
     if isinstance(out, (tuple, list)) and out and isinstance(out[0], (tuple, list)):
@@ -314,6 +359,7 @@ def check_outputs(out, part: str = 'the batch'):
     name = maps[int((~fine).nonzero()[0])][0]
     raise NonFiniteValue('output', f'{name} of {part}')
 
+# %% ../nbs/92_engineering.ipynb #7bdba4bb
 def nonfinite_grad(model: nn.Module):
     "The name of the first parameter whose gradient holds a NaN or an infinity (None: all finite)."
     named = [(n, p.grad) for n, p in model.named_parameters() if p.grad is not None]
@@ -322,6 +368,7 @@ def nonfinite_grad(model: nn.Module):
     fine = torch.isfinite(norms)
     return None if bool(fine.all()) else named[int((~fine).nonzero()[0])][0]
 
+# %% ../nbs/92_engineering.ipynb #72872970
 class FirstNonFinite(TorchDispatchMode):
     "Debug mode: remembers the first aten operator (forward or backward) with a non-finite output."
     def __init__(self):
@@ -345,6 +392,7 @@ class DiskFullError(OSError):
     "A file that did not fit on its filesystem; `str()` is one line: file, bytes needed and free."
     def __str__(self): return str(self.args[0]) if self.args else super().__str__()
 
+# %% ../nbs/92_engineering.ipynb #68d797bd
 class _Counter:
     "A write-only file that counts the bytes written to it and keeps none."
     def __init__(self): self.n = 0
@@ -356,6 +404,7 @@ def saved_size(obj) -> int:
     "The bytes `torch.save(obj)` writes, counted without keeping them (no copy in memory)."
     c = _Counter(); torch.save(obj, c); return c.n
 
+# %% ../nbs/92_engineering.ipynb #ddd25542
 def _full_errno(e: BaseException) -> int | None:
     "ENOSPC or EDQUOT if `e` or an exception it arose from is a full-disk OSError, else None."
     seen = set()
@@ -364,12 +413,14 @@ def _full_errno(e: BaseException) -> int | None:
         seen.add(id(e)); e = e.__cause__ or e.__context__
     return None
 
+# %% ../nbs/92_engineering.ipynb #5c8ce7c7
 def _mount(path) -> Path:
     "The mount point of the filesystem holding `path`."
     p = Path(path).resolve()
     while not os.path.ismount(p) and p != p.parent: p = p.parent
     return p
 
+# %% ../nbs/92_engineering.ipynb #5d17525d
 def _nbytes(n: int) -> str:
     "A byte count for people: '1,746,836 bytes (1.67 MiB)'."
     u = next(u for u in (3, 2, 1, 0) if n >= 1024 ** u or u == 0)
@@ -384,6 +435,7 @@ def disk_full_error(path, need: int, code: int = errno.ENOSPC, note: str = '') -
     err.errno, err.filename, err.needed, err.free = code, str(path), need, free
     return err
 
+# %% ../nbs/92_engineering.ipynb #332a972a
 def _save_full(e: BaseException, obj, path, slack: int = 64 * 1024) -> DiskFullError | None:
     """The `DiskFullError` of a failed `torch.save(obj)` to `path` if the disk is full, else None:
     ENOSPC/EDQUOT in `e`'s chain, or torch's own write error with less than size + `slack` free."""
@@ -395,6 +447,7 @@ def _save_full(e: BaseException, obj, path, slack: int = 64 * 1024) -> DiskFullE
     kept = f'the previous {path.name} is unchanged' if path.exists() else ''
     return disk_full_error(path, need, code or errno.ENOSPC, kept)
 
+# %% ../nbs/92_engineering.ipynb #480659ea
 def atomic_save(obj, path) -> Path:
     "torch.save to a temporary file, fsync, then os.replace onto `path`; full disk: DiskFullError."
     path = Path(path); path.parent.mkdir(parents=True, exist_ok=True)
@@ -411,8 +464,10 @@ def atomic_save(obj, path) -> Path:
         if tmp.exists(): tmp.unlink()
     return path
 
+# %% ../nbs/92_engineering.ipynb #bc39c501
 def atomic_link(src, dst) -> Path:
-    "Make `dst` name the same (never modified) file as `src`, atomically: hard link (or copy), then os.replace."
+    ("Make `dst` name the same (never modified) file as `src`, atomically: hard link (or copy), "
+     "then os.replace.")
     src, dst = Path(src), Path(dst)
     tmp = dst.with_name(f'.{dst.name}.{os.getpid()}.tmp')
     if tmp.exists(): tmp.unlink()
@@ -422,8 +477,10 @@ def atomic_link(src, dst) -> Path:
     os.replace(tmp, dst)
     return dst
 
+# %% ../nbs/92_engineering.ipynb #fbe009b0
 def read_torch_file(path, error=ValueError):
-    "`torch.load(path)` onto the CPU with weights_only=True; one `error` naming a missing or unreadable file."
+    ("`torch.load(path)` onto the CPU with weights_only=True; one `error` naming a missing or "
+     "unreadable file.")
     path = Path(path)
     if not path.is_file(): raise error(f'checkpoint {path}: file not found')
     try: return torch.load(path, map_location='cpu', weights_only=True)
@@ -431,27 +488,35 @@ def read_torch_file(path, error=ValueError):
         raise error(f'checkpoint {path}: not a readable torch checkpoint '
                     f'({type(e).__name__}: {str(e).splitlines()[0][:200]})') from None
 
+# %% ../nbs/92_engineering.ipynb #8c2794a9
 def load_checkpoint(path) -> dict:
-    "A bsdual checkpoint, loaded with weights_only=True onto the CPU; clear errors for missing or foreign files."
+    ("A bsdual checkpoint, loaded with weights_only=True onto the CPU; clear errors for missing or "
+     "foreign files.")
     path = Path(path)
     ck = read_torch_file(path, TrainSetupError)
-    if not (isinstance(ck, dict) and ck.get('format') == 'bsdual'):      # the authors' .ckpt (lesson 17)
+    if not (isinstance(ck, dict) and ck.get('format') == 'bsdual'):  # the authors' (lesson 17)
         from bsdual.config import convert_foreign
         try: ck = convert_foreign(ck, path) or ck
         except ValueError as e: raise TrainSetupError(str(e)) from None
-    if not isinstance(ck, dict) or ck.get('format') != 'bsdual' or ck.get('kind') not in ('denet', 'branch', 'dual'):
-        raise TrainSetupError(f'{path}: not a bsdual checkpoint (need format "bsdual" and kind denet|branch|dual)')
+    if (not isinstance(ck, dict) or ck.get('format') != 'bsdual'
+            or ck.get('kind') not in ('denet', 'branch', 'dual')):
+        raise TrainSetupError(f'{path}: not a bsdual checkpoint (need format "bsdual" and kind '
+                              'denet|branch|dual)')
     return ck
 
+# %% ../nbs/92_engineering.ipynb #04c8be84
 def rng_state() -> dict:
     "Python, numpy, torch (and CUDA) generator states as lists and tensors (weights_only-safe)."
     v, st, gauss = random.getstate()
     n = np.random.get_state()
-    r = {'python': [v, list(st), gauss], 'numpy': [n[0], n[1].tolist(), int(n[2]), int(n[3]), float(n[4])],
+    r = {'python': [v, list(st), gauss],
+         'numpy': [n[0], n[1].tolist(), int(n[2]), int(n[3]), float(n[4])],
          'torch': torch.get_rng_state()}
-    if torch.cuda.is_available() and torch.cuda.is_initialized(): r['cuda'] = torch.cuda.get_rng_state_all()
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        r['cuda'] = torch.cuda.get_rng_state_all()
     return r
 
+# %% ../nbs/92_engineering.ipynb #0b679a04
 def set_rng_state(r: dict):
     "Restore the states saved by `rng_state`."
     v, st, gauss = r['python']; random.setstate((v, tuple(st), gauss))
@@ -459,14 +524,12 @@ def set_rng_state(r: dict):
     torch.set_rng_state(r['torch'])
     if 'cuda' in r and torch.cuda.is_available(): torch.cuda.set_rng_state_all(r['cuda'])
 
-# %% ../nbs/92_engineering.ipynb #68d797bd
-# keys a resume may change
-_BOOKKEEPING = ('checkpoint_every', 'val_every', 'num_workers', 'precision', 'fast', 'cpu_heap')
-
+# %% ../nbs/92_engineering.ipynb #030ca628
 def cpu_state_dict(model) -> dict:
     "A CPU copy of the model's state dict."
     return {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
 
+# %% ../nbs/92_engineering.ipynb #b46836da
 def checkpoint_dict(kind, cfg: Config, model, opt, sched, scaler, progress: dict, run: dict,
                     log_bytes: int, history: list) -> dict:
     "Everything an exact resume needs (the table above), weights_only-loadable."
@@ -476,17 +539,23 @@ def checkpoint_dict(kind, cfg: Config, model, opt, sched, scaler, progress: dict
             'scaler': scaler.state_dict() if scaler is not None else {}, 'rng': rng_state(),
             'progress': progress, 'run': run, 'log_bytes': log_bytes, 'history': history}
 
+# %% ../nbs/92_engineering.ipynb #a5b08513
 def save_checkpoint(ckdir, ck: dict, stage_file: str | None = None) -> Path:
     "ckdir/last.pt, atomically; with `stage_file` that file too, last.pt being a second name of it."
     ckdir = Path(ckdir)
     if stage_file: return atomic_link(atomic_save(ck, ckdir / stage_file), ckdir / 'last.pt')
     return atomic_save(ck, ckdir / 'last.pt')
 
+# %% ../nbs/92_engineering.ipynb #0c77ed8f
 def restore_optim(opt, sched, scaler, ck: dict) -> tuple[int, int]:
     "Load Adam, scheduler and scaler states of a mid-stage checkpoint; -> (epoch, step) to go on."
     opt.load_state_dict(ck['optimizer']); sched.load_state_dict(ck['scheduler'])
     if ck.get('scaler'): scaler.load_state_dict(ck['scaler'])
     return ck['progress']['epoch'], ck['progress']['step']
+
+# %% ../nbs/92_engineering.ipynb #7ad8d7e7
+# keys a resume may change
+_BOOKKEEPING = ('checkpoint_every', 'val_every', 'num_workers', 'precision', 'fast', 'cpu_heap')
 
 def check_resume(ck: dict, cfg: Config, run: dict, path):
     "The configuration and run arguments of a resume must be those of the checkpoint."
@@ -523,6 +592,7 @@ class RunLog:
     def close(self):
         if self.f: self.f.close(); self.f = None
 
+# %% ../nbs/92_engineering.ipynb #20909957
 def read_log(path) -> list[dict]:
     "The records of a run's log.jsonl (a run folder or the file itself)."
     path = Path(path)
@@ -530,7 +600,7 @@ def read_log(path) -> list[dict]:
     if not path.is_file(): raise FileNotFoundError(f'{path}: no training log')
     return [json.loads(l) for l in path.read_text().splitlines() if l.strip()]
 
-# %% ../nbs/92_engineering.ipynb #20909957
+# %% ../nbs/92_engineering.ipynb #b58deae2
 LOG_KEYS = ('lr', 'loss', 'value', 'full', 'self', 'aps', 'acs', 'value_a', 'value_b', 'conf_a',
             'conf_b', 'dist_a', 'dist_b', 'val_epe', 'val_bad3', 'val_n', 'scu', 'scu_a', 'scu_b',
             'unl_n', 'disagreement')
@@ -560,6 +630,7 @@ def compact_log(logs, out, keys=LOG_KEYS, digits: int = 5, **meta) -> Path:
     tmp.write_text(''.join(json.dumps(r) + '\n' for r in recs)); os.replace(tmp, out)
     return out
 
+# %% ../nbs/92_engineering.ipynb #63e49273
 def progress_bar(enabled: bool, total: int, initial: int = 0, desc: str = ''):
     "A tqdm progress bar of `total` steps, or None when disabled."
     if not enabled: return None

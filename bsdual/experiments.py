@@ -25,44 +25,58 @@ __all__ = ['VARIANTS', 'SINGLE', 'ALIAS', 'TABLES', 'DEMO_TABLE', 'KEYS', 'PICK_
 
 # %% ../nbs/15_experiments.ipynb #ab17f56a
 VARIANTS = {
-    'none':     dict(aps=False, acs=False),                      # supervised only (Table V 'w/o both')
-    'aps':      dict(acs=False),                                 # APS only
-    'acs':      dict(aps=False),                                 # ACS only
-    'both':     dict(),                                          # the complete method (ACS & APS, bidirectional)
-    'scs_sps':  dict(adaptive_acs=False, adaptive_aps=False),    # static cross & static parallel
+    'none':     dict(aps=False, acs=False),         # supervised only (Table V 'w/o both')
+    'aps':      dict(acs=False),                    # APS only
+    'acs':      dict(aps=False),                    # ACS only
+    'both':     dict(),                             # the complete method (ACS & APS, bidirectional)
+    'scs_sps':  dict(adaptive_acs=False, adaptive_aps=False),  # static cross & static parallel
     'scs_aps':  dict(adaptive_acs=False),
     'acs_sps':  dict(adaptive_aps=False),
-    'uni':      dict(bidirectional=False),                       # A -> B only
-    'separate': dict(aps=False, acs=False, dist_loss=False),     # DEnet and Confnet trained separately
+    'uni':      dict(bidirectional=False),          # A -> B only
+    'separate': dict(aps=False, acs=False, dist_loss=False),  # DEnet and Confnet trained separately
 }
-SINGLE = {'none', 'separate'}          # evaluated as one branch (A), as the paper's single-branch baselines
-ALIAS = {'none-dual': 'none'}          # analysis row: the two supervised branches with the confident-branch pick
+SINGLE = {'none', 'separate'}  # evaluated as one branch (A), as the paper's single-branch baselines
+# analysis row: the two supervised branches with the confident-branch pick
+ALIAS = {'none-dual': 'none'}
 
+# %% ../nbs/15_experiments.ipynb #642a6f61
 TABLES = {
-    'II':   ('Comparison with classical and supervised stereo', [('SGM', 'sgm'), ('Stereo-UCL', 'stereo-ucl'), ('One supervised branch', 'none'), ('Dual branch, APS + ACS', 'both')]),
-    'V':    ('APS and ACS', [('w/o both (baseline)', 'none'), ('w/ APS only', 'aps'), ('w/ ACS only', 'acs'), ('w/ both (complete)', 'both')]),
-    'VI':   ('Adaptive vs static supervision', [('SCS & SPS', 'scs_sps'), ('SCS & APS', 'scs_aps'), ('ACS & SPS', 'acs_sps'), ('ACS & APS', 'both')]),
-    'VII':  ('Unidirectional vs bidirectional', [('Unidirectional', 'uni'), ('Bidirectional', 'both')]),
-    'VIII': ('Joint vs separate learning (single branch)', [('Separate', 'separate'), ('Joint', 'none')]),
+    'II':   ('Comparison with classical and supervised stereo',
+             [('SGM', 'sgm'), ('Stereo-UCL', 'stereo-ucl'), ('One supervised branch', 'none'),
+              ('Dual branch, APS + ACS', 'both')]),
+    'V':    ('APS and ACS', [('w/o both (baseline)', 'none'), ('w/ APS only', 'aps'),
+                             ('w/ ACS only', 'acs'), ('w/ both (complete)', 'both')]),
+    'VI':   ('Adaptive vs static supervision', [('SCS & SPS', 'scs_sps'), ('SCS & APS', 'scs_aps'),
+                                                ('ACS & SPS', 'acs_sps'), ('ACS & APS', 'both')]),
+    'VII':  ('Unidirectional vs bidirectional',
+             [('Unidirectional', 'uni'), ('Bidirectional', 'both')]),
+    'VIII': ('Joint vs separate learning (single branch)',
+             [('Separate', 'separate'), ('Joint', 'none')]),
 }
-DEMO_TABLE = ('Headline: classical vs supervised vs semi-supervised', [('SGM', 'sgm'), ('One supervised branch', 'none'),
-              ('Two supervised branches, confident pick (analysis)', 'none-dual'), ('Dual branch, APS + ACS', 'both')])
-
-def variants_for(tables) -> list[str]:
-    "The trained variants the given tables need, in a fixed order."
-    need = {ALIAS.get(k, k) for t in tables for _, k in (TABLES[t] if t in TABLES else DEMO_TABLE)[1]}
-    return [v for v in VARIANTS if v in need]
+DEMO_TABLE = ('Headline: classical vs supervised vs semi-supervised',
+              [('SGM', 'sgm'), ('One supervised branch', 'none'),
+               ('Two supervised branches, confident pick (analysis)', 'none-dual'),
+               ('Dual branch, APS + ACS', 'both')])
 
 # %% ../nbs/15_experiments.ipynb #2e414f1a
+def variants_for(tables) -> list[str]:
+    "The trained variants the given tables need, in a fixed order."
+    need = {ALIAS.get(k, k) for t in tables
+            for _, k in (TABLES[t] if t in TABLES else DEMO_TABLE)[1]}
+    return [v for v in VARIANTS if v in need]
+
+# %% ../nbs/15_experiments.ipynb #a2eb0308
 def _train(cfg, out, stages, init=None, progress=True, reuse=True) -> Path:
     "Run `bsdual.train.train` into `out` unless a finished `out/model.pt` exists; the model path."
     from bsdual.train import train
     out = Path(out)
     if reuse and (out / 'model.pt').is_file(): return out / 'model.pt'
-    if out.exists():                                              # an unfinished run: start it again
+    if out.exists():                                        # an unfinished run: start it again
         import shutil; shutil.rmtree(out)
-    return Path(train(cfg, out, data='synthetic', stages=stages, init=init, progress=progress)['model'])
+    return Path(train(cfg, out, data='synthetic', stages=stages, init=init,
+                      progress=progress)['model'])
 
+# %% ../nbs/15_experiments.ipynb #95d4d8fa
 def train_base(cfg: Config, out, progress=True, reuse=True) -> dict:
     "Pre-train a DEnet, then warm up two branches: {'pretrain': denet ckpt, 'warmup': dual ckpt}."
     out = Path(out)
@@ -70,20 +84,26 @@ def train_base(cfg: Config, out, progress=True, reuse=True) -> dict:
     warm = _train(cfg, out / 'warmup', ('warmup',), init=pre, progress=progress, reuse=reuse)
     return {'pretrain': pre, 'warmup': warm}
 
+# %% ../nbs/15_experiments.ipynb #eff746a6
 def train_variant(cfg: Config, name: str, out, base: dict, progress=True, reuse=True) -> Path:
-    "The semi-supervised stage of variant `name` from the warm-up checkpoint (`separate`: its own warm-up)."
+    ("The semi-supervised stage of variant `name` from the warm-up checkpoint "
+     "(`separate`: its own warm-up).")
     vcfg = cfg.replace(**VARIANTS[name])
     if name == 'separate':
-        return _train(vcfg, Path(out) / name, ('warmup', 'semi'), init=base['pretrain'], progress=progress, reuse=reuse)
-    return _train(vcfg, Path(out) / name, ('semi',), init=base['warmup'], progress=progress, reuse=reuse)
+        return _train(vcfg, Path(out) / name, ('warmup', 'semi'), init=base['pretrain'],
+                      progress=progress, reuse=reuse)
+    return _train(vcfg, Path(out) / name, ('semi',), init=base['warmup'], progress=progress,
+                  reuse=reuse)
 
-# %% ../nbs/15_experiments.ipynb #a2eb0308
+# %% ../nbs/15_experiments.ipynb #24bd6267
 def predictor(path, name: str, device=None) -> Predictor:
     "A Predictor of checkpoint `path`; the single-branch variants use branch A alone."
     p = Predictor.from_checkpoint(path, device=device)
-    if name in SINGLE and p.kind == 'dual': p = Predictor(p.model.a, p.cfg, 'branch', device=device, name=name)
+    if name in SINGLE and p.kind == 'dual':
+        p = Predictor(p.model.a, p.cfg, 'branch', device=device, name=name)
     return p
 
+# %% ../nbs/15_experiments.ipynb #17bbf3ec
 @torch.no_grad()
 def unlabelled_stats(p: Predictor, ds) -> dict:
     "SCU (sum over `ds` of each pair's mean confidence) and the mean |D_a - D_b| of a dual model."
@@ -99,6 +119,7 @@ def unlabelled_stats(p: Predictor, ds) -> dict:
     return {'scu': scu, 'disagreement': float(np.mean(dis)) if dis else math.nan,
             'picks_unlabelled': picks if p.kind == 'dual' else None}
 
+# %% ../nbs/15_experiments.ipynb #cf177c79
 def _scores(d, s) -> dict:
     "MAE and > 3 px rate (%) of disparity d [H, W] on the valid GT of sample s."
     m = disparity_metrics(d, s['disp'], s['valid'])
@@ -126,22 +147,25 @@ def pick_rows(p: Predictor, ds) -> list[dict]:
                      'correct': float((a, b)[k]['mae'] <= best)})
     return rows
 
+# %% ../nbs/15_experiments.ipynb #37a74332
 def benchmark(cfg: Config) -> dict:
     "The synthetic benchmark's test and unlabelled sets (fixed seeds from the preset)."
     return {'test': get_dataset('synthetic', split='test', cfg=cfg),
             'unlabelled': get_dataset('synthetic', split='train', labelled=False, cfg=cfg)}
 
+# %% ../nbs/15_experiments.ipynb #333a7bcb
 def score(method: str, cfg: Config, data: dict, path=None, progress=True) -> dict:
     "Per-sample rows, summary and (networks) SCU / disagreement of one method on the benchmark."
     if method in ('sgm', 'stereo-ucl'):
         fn = baseline(method, max_disp=cfg.max_disp)
-        return {'rows': evaluate(fn, data['test'], method, progress=progress), 'scu': None, 'disagreement': None}
+        return {'rows': evaluate(fn, data['test'], method, progress=progress), 'scu': None,
+                'disagreement': None}
     p = predictor(path, method)
     rows = evaluate(p, data['test'], method, progress=progress)
     pick = pick_rows(p, data['test']) if p.kind == 'dual' else None
     return {'rows': rows, 'pick': pick, **unlabelled_stats(p, data['unlabelled'])}
 
-# %% ../nbs/15_experiments.ipynb #95d4d8fa
+# %% ../nbs/15_experiments.ipynb #8e951ba4
 KEYS = ('out1', 'out2', 'out3', 'mae', 'rmse', 'density', 'out3_holes')
 
 def _summary(res: dict) -> dict:
@@ -149,8 +173,11 @@ def _summary(res: dict) -> dict:
     s = summarize(res['rows'], [k for k in KEYS if k in res['rows'][0]])
     return {**{k: s[k] for k in s}, 'scu': res.get('scu'), 'disagreement': res.get('disagreement')}
 
-def run_experiments(cfg: Config, out, tables=('II', 'V', 'VI', 'VII', 'VIII'), progress=True, reuse=True) -> dict:
-    "Train and score everything `tables` need; save and return {'config', 'methods', 'tables', 'seconds'}."
+# %% ../nbs/15_experiments.ipynb #6001bf77
+def run_experiments(cfg: Config, out, tables=('II', 'V', 'VI', 'VII', 'VIII'), progress=True,
+                    reuse=True) -> dict:
+    ("Train and score everything `tables` need; save and return "
+     "{'config', 'methods', 'tables', 'seconds'}.")
     out = Path(out); out.mkdir(parents=True, exist_ok=True)
     t0, spec = time.time(), {t: TABLES[t] if t in TABLES else DEMO_TABLE for t in tables}
     methods = list(dict.fromkeys(k for _, rows in spec.values() for _, k in rows))
@@ -160,21 +187,23 @@ def run_experiments(cfg: Config, out, tables=('II', 'V', 'VI', 'VII', 'VIII'), p
     paths.update({a: paths[m] for a, m in ALIAS.items() if a in methods})
     data = benchmark(cfg)
     scored = {m: score(m, cfg, data, paths.get(m), progress) for m in methods}
-    res = {'config': cfg.to_dict(), 'seconds': round(time.time() - t0, 1), 'n_test': len(data['test']),
-           'n_unlabelled': len(data['unlabelled']), 'methods': {}, 'tables': {}}
+    res = {'config': cfg.to_dict(), 'seconds': round(time.time() - t0, 1),
+           'n_test': len(data['test']), 'n_unlabelled': len(data['unlabelled']), 'methods': {},
+           'tables': {}}
     for m, r in scored.items():
         res['methods'][m] = {'summary': _summary(r), 'rows': r['rows'], 'pick': r.get('pick'),
                              'picks_unlabelled': r.get('picks_unlabelled'),
                              'checkpoint': str(paths[m]) if m in paths else None}
     for t, (title, rows) in spec.items():
         ref = rows[-1][1]
-        tests = {label: {k: paired_ttest(scored[m]['rows'], scored[ref]['rows'], k) for k in ('mae', 'out3')}
+        tests = {label: {k: paired_ttest(scored[m]['rows'], scored[ref]['rows'], k)
+                         for k in ('mae', 'out3')}
                  for label, m in rows[:-1] if len(scored[m]['rows']) > 1}
         res['tables'][t] = {'title': title, 'rows': rows, 'reference': ref, 'ttests': tests}
     (out / 'results.json').write_text(json.dumps(res, indent=1, default=str))
     return res
 
-# %% ../nbs/15_experiments.ipynb #eff746a6
+# %% ../nbs/15_experiments.ipynb #45dc1333
 def _pm(s, k, d=2) -> str:
     "'mean ± std' of key k of a summary."
     v = s.get(k)
@@ -185,8 +214,9 @@ def table_markdown(res: dict, t: str) -> str:
     "Markdown of table `t` of the results `res`."
     tab = res['tables'][t]
     scu = t in ('VI', 'VII', 'II', 'DEMO')
-    head = ['Method', '>1px (%)', '>2px (%)', '>3px (%)', 'MAE (px)', 'RMSE (px)', 'density (%)',
-            '>3px, holes as errors (%)'] + (['SCU'] if scu else []) + ['p (MAE) vs last', 'p (>3px) vs last']
+    head = (['Method', '>1px (%)', '>2px (%)', '>3px (%)', 'MAE (px)', 'RMSE (px)', 'density (%)',
+             '>3px, holes as errors (%)'] + (['SCU'] if scu else [])
+            + ['p (MAE) vs last', 'p (>3px) vs last'])
     name = tab['title'] if t == 'DEMO' else f"Table {t}: {tab['title']}"
     lines = [f"**{name}** ({res['n_test']} test pairs, mean ± std over pairs)", '',
              '| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
@@ -200,15 +230,17 @@ def table_markdown(res: dict, t: str) -> str:
         lines.append('| ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines)
 
+# %% ../nbs/15_experiments.ipynb #4b2624c9
 def results_markdown(res: dict) -> str:
     "Every table of `res`, with the preset and the run time."
     c = res['config']
-    head = (f"Preset `{c['name']}` (S={c['max_disp']}, crop {c['crop_h']}x{c['crop_w']}), seed {c['seed']}; "
-            f"{c['synth_labelled']} labelled, {c['synth_unlabelled']} unlabelled, {res['n_test']} test pairs; "
-            f"epochs: pretrain {c['pretrain_epochs']}, warm-up {c['warmup_epochs']}, semi {c['semi_epochs']}; "
-            f"{res['seconds']:.0f} s in all.")
-    picks = {m: pick_summary(v['pick'], v.get('picks_unlabelled')) for m, v in res['methods'].items()
-             if v.get('pick')}
+    head = (f"Preset `{c['name']}` (S={c['max_disp']}, crop {c['crop_h']}x{c['crop_w']}), "
+            f"seed {c['seed']}; {c['synth_labelled']} labelled, "
+            f"{c['synth_unlabelled']} unlabelled, {res['n_test']} test pairs; "
+            f"epochs: pretrain {c['pretrain_epochs']}, warm-up {c['warmup_epochs']}, "
+            f"semi {c['semi_epochs']}; {res['seconds']:.0f} s in all.")
+    picks = {m: pick_summary(v['pick'], v.get('picks_unlabelled'))
+             for m, v in res['methods'].items() if v.get('pick')}
     blocks = [head] + [table_markdown(res, t) for t in res['tables']]
     if picks: blocks.append(pick_markdown(picks, _labels(res), f" ({res['n_test']} test pairs)"))
     return '\n\n'.join(blocks)
@@ -220,8 +252,9 @@ def _labels(res: dict) -> dict:
         for lab, m in t['rows']: out.setdefault(m, lab)
     return out
 
-# %% ../nbs/15_experiments.ipynb #24bd6267
-PICK_WAYS = (('branch A alone', 'a'), ('branch B alone', 'b'), ('confident pick (the paper)', 'pick'),
+# %% ../nbs/15_experiments.ipynb #211a2216
+PICK_WAYS = (('branch A alone', 'a'), ('branch B alone', 'b'),
+             ('confident pick (the paper)', 'pick'),
              ('oracle pick (lower-error branch)', 'oracle'),
              ("per-pixel fusion (analysis, not the paper's)", 'fusion'))
 
@@ -234,6 +267,7 @@ def pick_summary(rows: list[dict], picks_unlabelled=None) -> dict:
         out[w] = {k: float(np.mean([r[f'{k}_{w}'] for r in rows])) for k in ('mae', 'out3')}
     return out
 
+# %% ../nbs/15_experiments.ipynb #7adc53fa
 def _ab(c) -> str:
     "'a / b' of a pair of counts (or n/a)."
     return 'n/a' if not c else f'{c[0]} / {c[1]}'
@@ -248,8 +282,9 @@ def pick_markdown(summaries: dict, labels: dict, note: str = '') -> str:
         for i, (how, w) in enumerate(PICK_WAYS):
             extra = [_ab(s['picks_test']), _ab(s['picks_unlabelled']),
                      f"{100 * s['accuracy']:.0f} %"] if w == 'pick' else ['', '', '']
-            lines.append('| ' + ' | '.join([labels.get(m, m) if i == 0 else '', how,
-                                            f"{s[w]['mae']:.3f}", f"{s[w]['out3']:.2f}"] + extra) + ' |')
+            cells = [labels.get(m, m) if i == 0 else '', how, f"{s[w]['mae']:.3f}",
+                     f"{s[w]['out3']:.2f}"] + extra
+            lines.append('| ' + ' | '.join(cells) + ' |')
     return '\n'.join(lines)
 
 # %% ../nbs/15_experiments.ipynb #1be080f9
@@ -265,6 +300,7 @@ def parse_seeds(text, what: str = '--seeds') -> list[int]:
     if not seeds: raise ValueError(f'{what}: no number in {text!r}')
     return sorted(seeds)
 
+# %% ../nbs/15_experiments.ipynb #e579501a
 def _scored(out, tables) -> dict | None:
     "The results.json in `out` if it already holds every table and the pick analysis, else None."
     f = Path(out) / 'results.json'
@@ -273,18 +309,19 @@ def _scored(out, tables) -> dict | None:
     ok = set(tables) <= set(r['tables']) and all('pick' in v for v in r['methods'].values())
     return r if ok else None
 
-def run_seeds(cfg: Config, out, seeds, tables=('DEMO',), progress=True, reuse=True, rescore=True) -> dict:
-    "`run_experiments` for each seed into out/seed-N, then `aggregate_seeds` (saved as multiseed.json)."
+def run_seeds(cfg: Config, out, seeds, tables=('DEMO',), progress=True, reuse=True,
+              rescore=True) -> dict:
+    ("`run_experiments` for each seed into out/seed-N, then `aggregate_seeds` "
+     "(saved as multiseed.json).")
     out = Path(out)
     per = {s: (None if rescore else _scored(out / f'seed-{s}', tables)) or
-              run_experiments(cfg.replace(seed=s), out / f'seed-{s}', tables, progress, reuse) for s in seeds}
+              run_experiments(cfg.replace(seed=s), out / f'seed-{s}', tables, progress, reuse)
+           for s in seeds}
     agg = aggregate_seeds(per)
     (out / 'multiseed.json').write_text(json.dumps(agg, indent=1, default=str))
     return agg
 
-# %% ../nbs/15_experiments.ipynb #e579501a
-AGG_KEYS = ('mae', 'out3', 'out3_holes', 'density')
-
+# %% ../nbs/15_experiments.ipynb #87ebb809
 def mdd(diffs, power: float = 0.8, alpha: float = 0.05) -> float:
     "Minimum detectable mean difference of a paired t-test on `diffs` (two-sided `alpha`, `power`)."
     from scipy import stats
@@ -294,6 +331,9 @@ def mdd(diffs, power: float = 0.8, alpha: float = 0.05) -> float:
     t = stats.t.ppf(1 - alpha / 2, n - 1) + stats.t.ppf(power, n - 1)
     return float(t * d.std(ddof=1) / math.sqrt(n))
 
+# %% ../nbs/15_experiments.ipynb #cb6b75df
+AGG_KEYS = ('mae', 'out3', 'out3_holes', 'density')
+
 def _seed_means(res: dict, m: str) -> dict:
     "The mean over test pairs of each AGG_KEYS metric of method m in one run."
     return {k: float(np.nanmean([r[k] for r in res['methods'][m]['rows']])) for k in AGG_KEYS}
@@ -302,12 +342,46 @@ def _light(rows) -> list[dict]:
     "Per-pair rows reduced to the name and AGG_KEYS."
     return [{'name': r['name'], **{k: r[k] for k in AGG_KEYS}} for r in rows]
 
+# %% ../nbs/15_experiments.ipynb #c5f6935d
 def _model_level(s: dict) -> dict:
-    "Which branch the pick took on most test pairs, which had the lower mean MAE, and if they agree."
+    ("Which branch the pick took on most test pairs, which had the lower mean MAE, "
+     "and if they agree.")
     major = int(s['picks_test'][1] > s['picks_test'][0])
     better = int(s['b']['mae'] < s['a']['mae'])
     return {'picked': 'AB'[major], 'better': 'AB'[better], 'agree': major == better}
 
+# %% ../nbs/15_experiments.ipynb #e4f94d5d
+def _method_entry(per: dict, seeds: list, m: str) -> dict:
+    "Method m over the seeds: per-seed means, mean ± std over seeds, light rows and pick stats."
+    ps = {s: _seed_means(per[s], m) for s in seeds}
+    over = {k: summarize([ps[s] for s in seeds], [k])[k] for k in AGG_KEYS}
+    entry = {'per_seed': ps, 'over_seeds': over,
+             'rows': {s: _light(per[s]['methods'][m]['rows']) for s in seeds}}
+    if per[seeds[0]]['methods'][m].get('pick'):
+        unl = [per[s]['methods'][m].get('picks_unlabelled') or [0, 0] for s in seeds]
+        entry['pick'] = {s: pick_summary(per[s]['methods'][m]['pick'], u)
+                         for s, u in zip(seeds, unl)}
+        entry['pick_model_level'] = {s: _model_level(entry['pick'][s]) for s in seeds}
+        entry['pick_pooled'] = pick_summary(
+            [r for s in seeds for r in per[s]['methods'][m]['pick']],
+            [sum(u[0] for u in unl), sum(u[1] for u in unl)])
+    return entry
+
+# %% ../nbs/15_experiments.ipynb #bf8a19e6
+def _seed_tests(agg: dict, m: str) -> dict:
+    "Method m against the reference: paired tests over seeds and pooled over pairs, and the MDD."
+    seeds, ref, t = agg['seeds'], agg['reference'], {}
+    for k in ('mae', 'out3'):
+        a = [agg['methods'][m]['per_seed'][s][k] for s in seeds]
+        b = [agg['methods'][ref]['per_seed'][s][k] for s in seeds]    # (int keys until returned)
+        pa = [r[k] for s in seeds for r in agg['methods'][m]['rows'][s]]
+        pb = [r[k] for s in seeds for r in agg['methods'][ref]['rows'][s]]
+        t[k] = {'seeds': paired_ttest(a, b) if len(seeds) > 1 else None,
+                'pooled': paired_ttest(pa, pb),
+                'mdd': mdd(np.subtract(a, b))}
+    return t
+
+# %% ../nbs/15_experiments.ipynb #7717ec7e
 def aggregate_seeds(per: dict, table: str = 'DEMO') -> dict:
     "Per-seed means, mean +- std over seeds, paired tests over seeds and pooled, MDD; pick stats."
     seeds = sorted(per)
@@ -318,38 +392,37 @@ def aggregate_seeds(per: dict, table: str = 'DEMO') -> dict:
     agg = {'seeds': seeds, 'table': table, 'title': title, 'rows': rows, 'reference': ref,
            'n_test': first['n_test'], 'config': cfg, 'methods': {}, 'tests': {}}
     for _, m in rows:
-        ps = {s: _seed_means(per[s], m) for s in seeds}
-        over = {k: summarize([ps[s] for s in seeds], [k])[k] for k in AGG_KEYS}
-        entry = {'per_seed': ps, 'over_seeds': over,
-                 'rows': {s: _light(per[s]['methods'][m]['rows']) for s in seeds}}
-        if per[seeds[0]]['methods'][m].get('pick'):
-            unl = [per[s]['methods'][m].get('picks_unlabelled') or [0, 0] for s in seeds]
-            entry['pick'] = {s: pick_summary(per[s]['methods'][m]['pick'], u) for s, u in zip(seeds, unl)}
-            entry['pick_model_level'] = {s: _model_level(entry['pick'][s]) for s in seeds}
-            entry['pick_pooled'] = pick_summary([r for s in seeds for r in per[s]['methods'][m]['pick']],
-                                                [sum(u[0] for u in unl), sum(u[1] for u in unl)])
-        agg['methods'][m] = entry
+        agg['methods'][m] = _method_entry(per, seeds, m)
     for label, m in rows[:-1]:
-        t = {}
-        for k in ('mae', 'out3'):
-            a = [agg['methods'][m]['per_seed'][s][k] for s in seeds]
-            b = [agg['methods'][ref]['per_seed'][s][k] for s in seeds]    # (int keys until returned)
-            pa = [r[k] for s in seeds for r in agg['methods'][m]['rows'][s]]
-            pb = [r[k] for s in seeds for r in agg['methods'][ref]['rows'][s]]
-            t[k] = {'seeds': paired_ttest(a, b) if len(seeds) > 1 else None,
-                    'pooled': paired_ttest(pa, pb),
-                    'mdd': mdd(np.subtract(a, b))}
-        agg['tests'][label] = t
+        agg['tests'][label] = _seed_tests(agg, m)
     return json.loads(json.dumps(agg, default=str))          # seed keys as strings, as in the file
 
-# %% ../nbs/15_experiments.ipynb #87ebb809
+# %% ../nbs/15_experiments.ipynb #345120a5
 def _ms(v, d=2) -> str:
     "'mean ± std' of a summarize() entry."
-    return 'n/a' if not v or not math.isfinite(v['mean']) else f"{v['mean']:.{d}f} ± {v['std']:.{d}f}"
+    return ('n/a' if not v or not math.isfinite(v['mean'])
+            else f"{v['mean']:.{d}f} ± {v['std']:.{d}f}")
 
+# %% ../nbs/15_experiments.ipynb #09cb4199
 def _p(t) -> str:
     "A p-value (and the mean difference) of a paired_ttest result."
     return '—' if not t else f"{t['p']:.3f} ({t['mean_diff']:+.3f})"
+
+# %% ../nbs/15_experiments.ipynb #669743b5
+def _multiseed_picks(agg: dict, labels: dict) -> list[str]:
+    "The pick lines of `multiseed_markdown`: pooled table, accuracy and model-level pick per seed."
+    seeds = agg['seeds']
+    picks = {m: e['pick_pooled'] for m, e in agg['methods'].items() if 'pick_pooled' in e}
+    if not picks: return []
+    acc = '; '.join(f"{labels[m]}: " + ', '.join(
+        f"{100 * agg['methods'][m]['pick'][str(s)]['accuracy']:.0f}" for s in seeds) for m in picks)
+    lvl = '; '.join(f"{labels[m]}: " + ', '.join(
+        f"s{s} {v['picked']}{'=' if v['agree'] else '≠'}{v['better']}"
+        for s, v in agg['methods'][m]['pick_model_level'].items()) for m in picks)
+    return ['', pick_markdown(picks, labels, f' (all {len(seeds)} seeds pooled)'), '',
+            f'Pick accuracy per seed (%): {acc}.', '',
+            'Branch the pick took on most test pairs vs the branch with the lower test MAE, per '
+            f'seed (= agree, ≠ disagree): {lvl}.']
 
 def multiseed_markdown(agg: dict) -> str:
     "The multi-seed tables: per-seed MAE, mean ± std over seeds, both paired tests, MDD; the picks."
@@ -365,36 +438,31 @@ def multiseed_markdown(agg: dict) -> str:
         o = e['over_seeds']
         cells = [label] + [f"{e['per_seed'][str(s)]['mae']:.3f}" for s in seeds]
         cells += [_ms(o['mae'], 3), _ms(o['out3']), _ms(o['out3_holes']), _ms(o['density'], 1)]
-        cells += [_p(t['mae']['seeds']), _p(t['mae']['pooled']), f"{t['mae']['mdd']:.3f}"] if t else ['—'] * 3
+        cells += ([_p(t['mae']['seeds']), _p(t['mae']['pooled']), f"{t['mae']['mdd']:.3f}"]
+                  if t else ['—'] * 3)
         lines.append('| ' + ' | '.join(cells) + ' |')
     labels = {m: lab for lab, m in agg['rows']}
-    picks = {m: e['pick_pooled'] for m, e in agg['methods'].items() if 'pick_pooled' in e}
-    if picks:
-        acc = '; '.join(f"{labels[m]}: " + ', '.join(f"{100 * agg['methods'][m]['pick'][str(s)]['accuracy']:.0f}"
-                                                    for s in seeds) for m in picks)
-        lvl = '; '.join(f"{labels[m]}: " + ', '.join(
-            f"s{s} {v['picked']}{'=' if v['agree'] else '≠'}{v['better']}"
-            for s, v in agg['methods'][m]['pick_model_level'].items()) for m in picks)
-        lines += ['', pick_markdown(picks, labels, f' (all {len(seeds)} seeds pooled)'), '',
-                  f'Pick accuracy per seed (%): {acc}.', '',
-                  'Branch the pick took on most test pairs vs the branch with the lower test MAE, per '
-                  f'seed (= agree, ≠ disagree): {lvl}.']
+    lines += _multiseed_picks(agg, labels)
     return '\n'.join(lines)
 
-# %% ../nbs/15_experiments.ipynb #cb6b75df
+# %% ../nbs/15_experiments.ipynb #5055364a
 def auroc(score, positive) -> float:
-    "Area under the ROC curve of `score` for the bool labels `positive` (Mann-Whitney, ties halved)."
+    ("Area under the ROC curve of `score` for the bool labels `positive` "
+     "(Mann-Whitney, ties halved).")
     from scipy.stats import rankdata
     s, y = np.asarray(score, np.float64).ravel(), np.asarray(positive, bool).ravel()
     n1, n0 = int(y.sum()), int((~y).sum())
     if n1 == 0 or n0 == 0: return math.nan
     return float((rankdata(s)[y].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
 
+# %% ../nbs/15_experiments.ipynb #575e8a84
 def unlabelled_truth(cfg: Config):
-    "The benchmark's unlabelled training pairs again, now with the ground truth that training never sees."
+    ("The benchmark's unlabelled training pairs again, now with the ground truth that training "
+     "never sees.")
     ds = get_dataset('synthetic', split='train', labelled=False, cfg=cfg)
     return type(ds)(ds.n, ds.H, ds.W, ds.S, seed=ds.seed, labelled=True)
 
+# %% ../nbs/15_experiments.ipynb #0936cc84
 @torch.no_grad()
 def pseudo_label_quality(path, cfg: Config) -> dict:
     "Each branch of checkpoint `path` on the unlabelled pairs, scored against their hidden GT."
@@ -407,45 +475,53 @@ def pseudo_label_quality(path, cfg: Config) -> dict:
         v = s['valid']
         for b in 'ab':
             err, K = (r[f'disp_{b}'].cpu() - s['disp']).abs(), r[f'conf_{b}'].cpu()   # [H, W]
-            rows[b].append({'mae': float(err[v].mean()), 'out3': 100 * float((err[v] > 3).float().mean()),
-                            'confident_wrong': 100 * float(((err > 3) & (K > 0.5))[v].float().mean()),
-                            'auroc': auroc(K[v], err[v] < 3), 'kbar': float(K[v].mean())})
+            rows[b].append({
+                'mae': float(err[v].mean()), 'out3': 100 * float((err[v] > 3).float().mean()),
+                'confident_wrong': 100 * float(((err > 3) & (K > 0.5))[v].float().mean()),
+                'auroc': auroc(K[v], err[v] < 3), 'kbar': float(K[v].mean())})
     return {b: {k: float(np.nanmean([x[k] for x in rows[b]])) for k in rows[b][0]} for b in 'ab'}
 
+# %% ../nbs/15_experiments.ipynb #b99a870b
 def label_curve(cfg: Config, out, labels=(2, 4, 8, 16), seeds=(0, 1, 2), progress=True, reuse=True,
                 rescore=True) -> dict:
-    "`run_seeds` of the headline per number of labelled pairs (out/labels-N), with the teachers' quality."
+    ("`run_seeds` of the headline per number of labelled pairs (out/labels-N), "
+     "with the teachers' quality.")
     out = Path(out)
     curve = {}
     for n in labels:
         c = cfg.replace(synth_labelled=n)
-        curve[str(n)] = run_seeds(c, out / f'labels-{n}', seeds, ('DEMO',), progress, reuse, rescore)
+        curve[str(n)] = run_seeds(c, out / f'labels-{n}', seeds, ('DEMO',), progress, reuse,
+                                  rescore)
         curve[str(n)]['teacher'] = {str(s): pseudo_label_quality(
             out / f'labels-{n}' / f'seed-{s}' / 'runs' / 'warmup' / 'model.pt', c.replace(seed=s))
             for s in seeds}
     (out / 'label_curve.json').write_text(json.dumps(curve, indent=1, default=str))
     return curve
 
+# %% ../nbs/15_experiments.ipynb #153c7e05
 def label_curve_markdown(curve: dict, methods=('none', 'both')) -> str:
     "MAE (mean ± std over seeds) of `methods` per number of labelled pairs, with both paired tests."
     aggs = list(curve.values())
     labels = {m: lab for lab, m in aggs[0]['rows']}
-    head = ['labelled pairs', 'seeds'] + [f'{labels[m]}: MAE (px)' for m in methods] + \
-           ['p over seeds (Δ MAE)', 'p pooled (Δ MAE)', 'MDD (px)', 'dual better in seeds',
-            'warm-up teachers on the unlabelled pairs: MAE (px) / >3px (%) / confidently wrong (%) / AUROC of K']
+    head = (['labelled pairs', 'seeds'] + [f'{labels[m]}: MAE (px)' for m in methods] +
+            ['p over seeds (Δ MAE)', 'p pooled (Δ MAE)', 'MDD (px)', 'dual better in seeds',
+             'warm-up teachers on the unlabelled pairs: MAE (px) / >3px (%) / '
+             'confidently wrong (%) / AUROC of K'])
     lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     for n, agg in curve.items():
         t = agg['tests'][labels[methods[0]]]['mae']
         ps = [agg['methods'][m]['per_seed'] for m in methods]
         wins = sum(ps[1][s]['mae'] < ps[0][s]['mae'] for s in ps[0])
-        tq = [q[b] for q in agg.get('teacher', {}).values() for b in 'ab']          # seeds x branches
-        teach = ' / '.join(f"{np.mean([q[k] for q in tq]):.2f}" for k in ('mae', 'out3', 'confident_wrong', 'auroc'))
+        tq = [q[b] for q in agg.get('teacher', {}).values() for b in 'ab']    # seeds x branches
+        teach = ' / '.join(f"{np.mean([q[k] for q in tq]):.2f}"
+                           for k in ('mae', 'out3', 'confident_wrong', 'auroc'))
         lines.append('| ' + ' | '.join([n, str(len(agg['seeds']))] +
                      [_ms(agg['methods'][m]['over_seeds']['mae'], 3) for m in methods] +
                      [_p(t['seeds']), _p(t['pooled']), f"{t['mdd']:.3f}", f'{wins} of {len(ps[0])}',
                       teach if tq else 'n/a']) + ' |')
     return '\n'.join(lines)
 
+# %% ../nbs/15_experiments.ipynb #baf4804a
 def label_curve_figure(curve: dict, methods=('none', 'both')):
     "MAE against the number of labelled pairs: mean over seeds ± std, one line per method."
     import matplotlib.pyplot as plt
@@ -458,9 +534,10 @@ def label_curve_figure(curve: dict, methods=('none', 'both')):
         sd = [curve[str(n)]['methods'][m]['over_seeds']['mae']['std'] for n in ns]
         x = np.array(ns) * (1 + 0.03 * (j - 0.5))                     # side by side, not on top
         ax.errorbar(x, mu, yerr=sd, marker='o', capsize=3, label=VARIANT_LABELS.get(m, labels[m]))
-    ax.set(xscale='log', xticks=ns, xticklabels=[str(n) for n in ns], xlabel='labelled training pairs',
-           ylabel='test MAE (px)', title='Label scarcity: mean ± std over seeds')
-    ax.legend(fontsize=8); fig.tight_layout()
+    ax.set(xscale='log', xticks=ns, xticklabels=[str(n) for n in ns],
+           xlabel='labelled training pairs', ylabel='test MAE (px)',
+           title='Label scarcity: mean ± std over seeds')
+    ax.legend(fontsize=10); fig.tight_layout()
     return fig
 
 # %% ../nbs/15_experiments.ipynb #d97695e7
@@ -473,36 +550,52 @@ def confidence_levels(root, seed: int, cfg: Config, n: int = 8) -> dict:
     test = get_dataset('synthetic', split='test', cfg=cfg)
     pre = load_checkpoint(root / 'runs' / 'pretrain' / 'model.pt')
     models = {'initialisation': from_denet(pre['model'], cfg, False, branch_seeds(seed)).eval(),
-              'after warm-up': Predictor.from_checkpoint(root / 'runs' / 'warmup' / 'model.pt').model,
-              'after semi (APS + ACS)': Predictor.from_checkpoint(root / 'runs' / 'both' / 'model.pt').model}
+              'after warm-up':
+                  Predictor.from_checkpoint(root / 'runs' / 'warmup' / 'model.pt').model,
+              'after semi (APS + ACS)':
+                  Predictor.from_checkpoint(root / 'runs' / 'both' / 'model.pt').model}
     out = {}
     for name, m in models.items():
-        ks = [predict_pair(m.branches, test[i]['left'], test[i]['right']) for i in range(min(n, len(test)))]
+        ks = [predict_pair(m.branches, test[i]['left'], test[i]['right'])
+              for i in range(min(n, len(test)))]
         out[name] = {b: float(np.mean([float(r[f'conf_{b}'].mean()) for r in ks])) for b in 'ab'}
     return out
 
+# %% ../nbs/15_experiments.ipynb #d35dd972
 def levels_markdown(levels: dict) -> str:
     "Table of `confidence_levels` results {seed: levels}: mean K_a / K_b at each point of the run."
     stages = list(next(iter(levels.values())))
     lines = ['| seed | ' + ' | '.join(f'{s}: mean K_a / K_b' for s in stages) + ' |',
              '|' + '---|' * (len(stages) + 1)]
     for s, lv in levels.items():
-        lines.append(f'| {s} | ' + ' | '.join(f"{lv[t]['a']:.3f} / {lv[t]['b']:.3f}" for t in stages) + ' |')
+        lines.append(f'| {s} | '
+                     + ' | '.join(f"{lv[t]['a']:.3f} / {lv[t]['b']:.3f}" for t in stages) + ' |')
     return '\n'.join(lines)
 
-# %% ../nbs/15_experiments.ipynb #d35dd972
+# %% ../nbs/15_experiments.ipynb #fadc4bdb
+# figure labels, whatever table a run came from
+VARIANT_LABELS = {'sgm': 'SGM', 'stereo-ucl': 'Stereo-UCL', 'none': 'one supervised branch',
+                  'none-dual': 'two supervised branches, confident pick',
+                  'both': 'BSDual-CNN (APS + ACS)', 'aps': 'BSDual-CNN, APS only',
+                  'acs': 'BSDual-CNN, ACS only', 'uni': 'BSDual-CNN, unidirectional',
+                  'separate': 'one branch, separate learning'}
+
+# %% ../nbs/15_experiments.ipynb #94ce79b0
 def _disp(method, res, data, i, cfg):
     "The disparity of `method` on test pair `i`."
     s = data['test'][i]
-    if method in ('sgm', 'stereo-ucl'): return baseline(method, max_disp=cfg.max_disp)(s['left'], s['right'])
+    if method in ('sgm', 'stereo-ucl'):
+        return baseline(method, max_disp=cfg.max_disp)(s['left'], s['right'])
     return predictor(res['methods'][method]['checkpoint'], method)(s['left'], s['right'])
 
 def error_figure(res, data, cfg, methods, index=0):
     "Fig. 6 style: |error| maps of `methods` on one test pair."
     from bsdual.predict import show_error_maps
     names = {**_labels(res), **VARIANT_LABELS}
-    return show_error_maps(data['test'][index], {names.get(m, m): _disp(m, res, data, index, cfg) for m in methods})
+    return show_error_maps(data['test'][index],
+                           {names.get(m, m): _disp(m, res, data, index, cfg) for m in methods})
 
+# %% ../nbs/15_experiments.ipynb #27dc7a4a
 def confidence_figure(res, data, method='both', index=0):
     "Fig. 9 style: disparity and confidence of both branches on one unlabelled pair."
     import matplotlib.pyplot as plt
@@ -513,40 +606,47 @@ def confidence_figure(res, data, method='both', index=0):
     with torch.no_grad(): r = predict_pair(p.model.branches, s['left'], s['right'])
     vmax = float(max(r['disp_a'].max(), r['disp_b'].max()))
     ims = [('left (unlabelled)', s['left'].permute(1, 2, 0).numpy()),
-           ('D_a', colorize_disparity(r['disp_a'].numpy(), vmax=vmax)), (f"K_a (mean {float(r['conf_a'].mean()):.2f})", colorize_confidence(r['conf_a'].numpy())),
-           ('D_b', colorize_disparity(r['disp_b'].numpy(), vmax=vmax)), (f"K_b (mean {float(r['conf_b'].mean()):.2f})", colorize_confidence(r['conf_b'].numpy()))]
-    fig, ax = plt.subplots(1, 5, figsize=(13, 2.3))
-    for a, (t, im) in zip(ax, ims): a.imshow(im); a.set_title(t, fontsize=8); a.axis('off')
+           ('D_a', colorize_disparity(r['disp_a'].numpy(), vmax=vmax)),
+           (f"K_a (mean {float(r['conf_a'].mean()):.2f})",
+            colorize_confidence(r['conf_a'].numpy())),
+           ('D_b', colorize_disparity(r['disp_b'].numpy(), vmax=vmax)),
+           (f"K_b (mean {float(r['conf_b'].mean()):.2f})",
+            colorize_confidence(r['conf_b'].numpy()))]
+    fig, ax = plt.subplots(2, 3, figsize=(9.5, 4.8))    # the image, then branch A's row, B's row
+    for a in ax.flat: a.axis('off')
+    for a, (t, im) in zip([ax[0, 0], ax[0, 1], ax[0, 2], ax[1, 1], ax[1, 2]], ims):
+        a.imshow(im); a.set_title(t, fontsize=11)
     fig.tight_layout(); return fig
 
-VARIANT_LABELS = {'sgm': 'SGM', 'stereo-ucl': 'Stereo-UCL', 'none': 'one supervised branch',
-                  'none-dual': 'two supervised branches, confident pick', 'both': 'BSDual-CNN (APS + ACS)',
-                  'aps': 'BSDual-CNN, APS only', 'acs': 'BSDual-CNN, ACS only', 'uni': 'BSDual-CNN, unidirectional',
-                  'separate': 'one branch, separate learning'}   # figure labels, whatever table a run came from
-
+# %% ../nbs/15_experiments.ipynb #db4927da
 def curves_figure(out, variants=('none', 'both')):
     "Validation MAE, SCU and branch disagreement per epoch of the semi stage of `variants`."
     import matplotlib.pyplot as plt
     from bsdual.train import read_log
-    fig, ax = plt.subplots(1, 3, figsize=(12, 3))
+    fig, ax = plt.subplots(1, 3, figsize=(9.5, 3.3))
     for v in variants:
-        ev = [r for r in read_log(Path(out) / 'runs' / v / 'log.jsonl') if r.get('event') == 'epoch' and r.get('stage') == 'semi']
+        ev = [r for r in read_log(Path(out) / 'runs' / v / 'log.jsonl')
+              if r.get('event') == 'epoch' and r.get('stage') == 'semi']
         if not ev: continue
         ep = [r['epoch'] + 1 for r in ev]
-        for a, k, t in zip(ax, ('val_epe', 'scu', 'disagreement'), ('validation EPE (px)', 'SCU (unlabelled)', 'mean |D_a - D_b| (unlabelled)')):
+        titles = ('validation EPE (px)', 'SCU (unlabelled)', 'mean |D_a - D_b| (unlabelled)')
+        for a, k, t in zip(ax, ('val_epe', 'scu', 'disagreement'), titles):
             ys = [r.get(k, math.nan) for r in ev]
             a.plot(ep, ys, marker='o', label=VARIANT_LABELS.get(v, v))
-            a.set_title(t, fontsize=9); a.set_xlabel('semi epoch')
-    ax[0].legend(fontsize=8); fig.tight_layout(); return fig
+            a.set_title(t, fontsize=11); a.set_xlabel('semi epoch')
+    ax[0].legend(fontsize=11); fig.tight_layout(); return fig
 
+# %% ../nbs/15_experiments.ipynb #7ad764d1
 TERMS = (('value_a', 'L_value (branch A)'), ('dist_kl_a', 'L_dist - H(target), KL (branch A)'),
          ('conf_a', 'L_conf (branch A)'), ('aps', 'L_APS'), ('acs_kl', 'L_ACS - H(target), KL'))
 
 def terms_figure(out, variants=('none', 'both'), smooth: int = 8):
-    "Each loss term of the semi stage per step (moving average), for `variants`: curves that compare."
+    ("Each loss term of the semi stage per step (moving average), for `variants`: "
+     "curves that compare.")
     import matplotlib.pyplot as plt
     from bsdual.train import read_log
-    fig, ax = plt.subplots(1, len(TERMS), figsize=(15, 2.8))
+    fig, ax = plt.subplots(2, 3, figsize=(9.5, 5.4))                 # 5 terms, the legend 6th
+    ax = ax.ravel()
     for v in variants:
         st = [r for r in read_log(Path(out) / 'runs' / v / 'log.jsonl')
               if r.get('event') == 'step' and r.get('stage') == 'semi']
@@ -555,21 +655,25 @@ def terms_figure(out, variants=('none', 'both'), smooth: int = 8):
             if not np.isfinite(ys).any(): continue
             ys = np.convolve(ys, np.ones(smooth) / smooth, mode='valid')
             a.plot(np.arange(ys.size) + smooth, ys, label=VARIANT_LABELS.get(v, v))
-            a.set_title(t, fontsize=8); a.set_xlabel('semi step')
-    ax[0].legend(fontsize=7); fig.tight_layout(); return fig
+            a.set_title(t, fontsize=11); a.set_xlabel('semi step')
+    ax[5].axis('off'); ax[5].legend(*ax[0].get_legend_handles_labels(), loc='center', fontsize=11)
+    fig.tight_layout(); return fig
 
+# %% ../nbs/15_experiments.ipynb #0044f3ca
 def reconstruction_figure(res, data, method='both', index=0, out_ply=None):
-    "The point cloud of one test pair from GT and from `method`; optionally writes the prediction's PLY."
+    ("The point cloud of one test pair from GT and from `method`; "
+     "optionally writes the prediction's PLY.")
     from bsdual.reconstruct import point_cloud, write_ply, show_reconstruction
     s = data['test'][index]
-    d = _disp(method, res, data, index, load_preset('tiny') if res is None else Config.from_dict(res['config']))
+    d = _disp(method, res, data, index,
+              load_preset('tiny') if res is None else Config.from_dict(res['config']))
     Q = s.get('Q')
     gt = point_cloud(s['disp'], s['left'], Q=Q, f=s['f'], baseline=s['baseline'], valid=s['valid'])
     pr = point_cloud(d, s['left'], Q=Q, f=s['f'], baseline=s['baseline'])
     if out_ply is not None: write_ply(out_ply, *pr)
     return show_reconstruction({'ground truth': gt, method: pr})
 
-# %% ../nbs/15_experiments.ipynb #fadc4bdb
+# %% ../nbs/15_experiments.ipynb #7fe94305
 def write_report(res: dict, out, cfg: Config) -> Path:
     "The report folder of a results dict: table.md, table.json, the PNGs in figures/, scene.ply."
     import matplotlib; matplotlib.use('Agg', force=False)
@@ -577,9 +681,12 @@ def write_report(res: dict, out, cfg: Config) -> Path:
     rep = Path(out) / 'report'; (rep / 'figures').mkdir(parents=True, exist_ok=True)
     md = results_markdown(res)
     (rep / 'table.md').write_text(md + '\n')
-    (rep / 'table.json').write_text(json.dumps({m: v['summary'] for m, v in res['methods'].items()} | {'tables': res['tables'], 'seconds': res['seconds']}, indent=1, default=str))
+    summaries = {m: v['summary'] for m, v in res['methods'].items()}
+    (rep / 'table.json').write_text(json.dumps(
+        summaries | {'tables': res['tables'], 'seconds': res['seconds']}, indent=1, default=str))
     data = benchmark(cfg)
-    methods = [m for m in ('sgm', 'none', 'both') if m in res['methods']]   # error maps: the headline methods
+    # error maps: the headline methods
+    methods = [m for m in ('sgm', 'none', 'both') if m in res['methods']]
     figs = {'errors': lambda: error_figure(res, data, cfg, methods),
             'confidence': lambda: confidence_figure(res, data),
             'curves': lambda: curves_figure(out), 'terms': lambda: terms_figure(out),
@@ -591,59 +698,65 @@ def write_report(res: dict, out, cfg: Config) -> Path:
     if note: (rep / 'table.md').write_text(md + '\n\n' + note + '\n')
     return rep
 
+# %% ../nbs/15_experiments.ipynb #a17b54c3
 def committed(name: str):
     "A result file committed in the repository's experiments/ folder (None outside a clone)."
     import bsdual
     f = Path(bsdual.__file__).resolve().parents[1] / 'experiments' / name
     return json.loads(f.read_text()) if f.is_file() else None
 
+# %% ../nbs/15_experiments.ipynb #7cd6120a
 def multiseed_note() -> str:
-    "What the pre-registered study over seeds decided (experiments/claim/summary.md; '' outside a clone)."
+    ("What the pre-registered study over seeds decided "
+     "(experiments/claim/summary.md; '' outside a clone).")
     import bsdual
     f = Path(bsdual.__file__).resolve().parents[1] / 'experiments' / 'claim' / 'summary.md'
     if not f.is_file(): return ''
     return ('One run of the demo is one seed; the claim is decided over 8 seeds with its controls '
-            '(lesson 15, `python -m bsdual.claim`, experiments/claim/):\n\n' + f.read_text().strip())
+            '(lesson 15, `python -m bsdual.claim`, experiments/claim/):\n\n'
+            + f.read_text().strip())
 
+# %% ../nbs/15_experiments.ipynb #16aea7bb
 def demo(cfg: Config | None = None, out='runs/demo', progress=True, reuse=True) -> dict:
-    "Run the headline comparison on the synthetic benchmark; returns the results (report in out/report)."
+    ("Run the headline comparison on the synthetic benchmark; "
+     "returns the results (report in out/report).")
     cfg = cfg or load_preset('tiny')
     res = run_experiments(cfg, out, tables=('DEMO',), progress=progress, reuse=reuse)
     res['report'] = str(write_report(res, out, cfg))
     return res
 
+# %% ../nbs/15_experiments.ipynb #cfa11011
 def demo_parser() -> argparse.ArgumentParser:
     "The argparse parser of `bsdual demo`."
-    p = argparse.ArgumentParser(prog='bsdual demo', description='The CPU demo: SGM vs one supervised branch vs the semi-supervised '
-                                'dual branch (APS + ACS) on the embedded synthetic endoscopic data, trained end to end.')
-    p.add_argument('--out', default='runs/demo', help='output folder (runs/, results.json, report/) [default: runs/demo]')
-    p.add_argument('--tables', default='DEMO', help="'DEMO' (headline), or a comma list of II,V,VI,VII,VIII, or 'all'")
-    p.add_argument('--seeds', default=None, help="several seeds, e.g. 0-7 or 0,3,5: one run per seed in "
-                   "OUT/seed-N, then the tables over seeds (OUT/multiseed.md) [default: --seed alone]")
-    p.add_argument('--labels', default=None, help='numbers of labelled pairs, e.g. 2,4,8,16: the label-'
-                   'scarcity curve over --seeds, in OUT/labels-N/seed-S and OUT/label_curve.md')
-    p.add_argument('--fresh', action='store_true', help='retrain even where a finished run exists in --out')
+    p = argparse.ArgumentParser(
+        prog='bsdual demo',
+        description='The CPU demo: SGM vs one supervised branch vs the semi-supervised dual branch '
+                    '(APS + ACS) on the embedded synthetic endoscopic data, trained end to end.')
+    p.add_argument('--out', default='runs/demo',
+                   help='output folder (runs/, results.json, report/) [default: runs/demo]')
+    p.add_argument('--tables', default='DEMO',
+                   help="'DEMO' (headline), or a comma list of II,V,VI,VII,VIII, or 'all'")
+    p.add_argument('--seeds', default=None,
+                   help="several seeds, e.g. 0-7 or 0,3,5: one run per seed in OUT/seed-N, "
+                        "then the tables over seeds (OUT/multiseed.md) [default: --seed alone]")
+    p.add_argument('--labels', default=None,
+                   help='numbers of labelled pairs, e.g. 2,4,8,16: the label-scarcity curve over '
+                        '--seeds, in OUT/labels-N/seed-S and OUT/label_curve.md')
+    p.add_argument('--fresh', action='store_true',
+                   help='retrain even where a finished run exists in --out')
     p.add_argument('--no-progress', action='store_true', help='no progress bars')
     add_config_args(p)
     return p
 
-def demo_main(argv=None) -> int:
-    "`bsdual demo ...`: run, print the table, write the report; returns the exit status."
-    a = demo_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
-    cfg = config_from_args(a)
-    tables = ('DEMO',) + tuple(TABLES) if a.tables == 'all' else tuple(t.strip() for t in a.tables.split(',') if t.strip())
-    bad = [t for t in tables if t not in TABLES and t != 'DEMO']
-    if bad: print(f'bsdual demo: --tables: unknown table(s) {bad} (choose DEMO or {", ".join(TABLES)})', file=sys.stderr); return 2
-    try:
-        seeds = parse_seeds(a.seeds) if a.seeds is not None else None
-        labels = parse_seeds(a.labels, '--labels') if a.labels is not None else None
-    except ValueError as e:
-        print(f'bsdual demo: {e}', file=sys.stderr); return 2
-    if labels is not None and seeds is None:
-        print('bsdual demo: --labels needs --seeds (the curve is measured over several seeds)', file=sys.stderr)
-        return 2
-    t0, kw = time.time(), dict(progress=not a.no_progress, reuse=not a.fresh)
-    out = Path(a.out)
+# %% ../nbs/15_experiments.ipynb #0af43200
+def _demo_tables(text: str) -> tuple:
+    "The tables `--tables` names: 'all', or a comma list of DEMO and the paper's tables."
+    if text == 'all': return ('DEMO',) + tuple(TABLES)
+    return tuple(t.strip() for t in text.split(',') if t.strip())
+
+# %% ../nbs/15_experiments.ipynb #5235b0c7
+def _demo_run(cfg: Config, out: Path, tables, seeds, labels, kw: dict, t0: float) -> int:
+    "Run the label curve, the seeds or one run of `bsdual demo`; write and print its tables; 0."
     if labels is not None:
         curve = label_curve(cfg, out, labels, seeds, **kw)
         md = label_curve_markdown(curve)
@@ -659,3 +772,26 @@ def demo_main(argv=None) -> int:
     rep = write_report(res, out, cfg)
     print('\n' + results_markdown(res) + f'\n\nreport: {rep}  ({time.time() - t0:.0f} s)')
     return 0
+
+# %% ../nbs/15_experiments.ipynb #7f3e239b
+def demo_main(argv=None) -> int:
+    "`bsdual demo ...`: run, print the table, write the report; returns the exit status."
+    a = demo_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
+    cfg = config_from_args(a)
+    tables = _demo_tables(a.tables)
+    bad = [t for t in tables if t not in TABLES and t != 'DEMO']
+    if bad:
+        print(f'bsdual demo: --tables: unknown table(s) {bad} (choose DEMO or {", ".join(TABLES)})',
+              file=sys.stderr)
+        return 2
+    try:
+        seeds = parse_seeds(a.seeds) if a.seeds is not None else None
+        labels = parse_seeds(a.labels, '--labels') if a.labels is not None else None
+    except ValueError as e:
+        print(f'bsdual demo: {e}', file=sys.stderr); return 2
+    if labels is not None and seeds is None:
+        print('bsdual demo: --labels needs --seeds (the curve is measured over several seeds)',
+              file=sys.stderr)
+        return 2
+    t0, kw = time.time(), dict(progress=not a.no_progress, reuse=not a.fresh)
+    return _demo_run(cfg, Path(a.out), tables, seeds, labels, kw, t0)

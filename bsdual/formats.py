@@ -28,18 +28,21 @@ __all__ = ['SCARED_CALIB_NAMES', 'SCARED_SUBJECTS', 'SCARED_TEST_SUBJECTS', 'SER
 class DatasetError(ValueError):
     "A dataset file or folder that is missing, malformed or inconsistent (the message names it)."
 
+# %% ../nbs/94_formats.ipynb #49f9ced2
 def _file(p, what: str = 'file') -> Path:
     "`p` as a Path if it is a file, else a `DatasetError`."
     p = Path(p)
     if not p.is_file(): raise DatasetError(f'{p}: {what} not found')
     return p
 
+# %% ../nbs/94_formats.ipynb #8fcf7f31
 def _dir(p, what: str = 'folder') -> Path:
     "`p` as a Path if it is a folder, else a `DatasetError`."
     p = Path(p)
     if not p.is_dir(): raise DatasetError(f'{p}: {what} not found')
     return p
 
+# %% ../nbs/94_formats.ipynb #89246dc4
 def _first(folder: Path, names, what: str) -> Path:
     "The first of `names` that is a file in `folder`, else an error listing them all."
     for n in names:
@@ -55,29 +58,39 @@ def read_pfm(path) -> np.ndarray:
     data = path.read_bytes()
     m = _PFM_HEAD.match(data[:256])
     if not data.startswith((b'PF', b'Pf')) or m is None:
-        raise DatasetError(f"{path}: bad PFM header (expected 'PF' or 'Pf', width, height, scale), got {data[:24]!r}")
+        raise DatasetError(f"{path}: bad PFM header (expected 'PF' or 'Pf', width, height, "
+                           f"scale), got {data[:24]!r}")
     try: w, h, scale = int(m[2]), int(m[3]), float(m[4])
-    except ValueError: raise DatasetError(f'{path}: bad PFM header: width/height/scale {m[2]!r} {m[3]!r} {m[4]!r} are not numbers') from None
+    except ValueError:
+        raise DatasetError(f'{path}: bad PFM header: width/height/scale {m[2]!r} {m[3]!r} '
+                           f'{m[4]!r} are not numbers') from None
     if w <= 0 or h <= 0 or scale == 0 or not np.isfinite(scale):
         raise DatasetError(f'{path}: bad PFM header: width {w}, height {h}, scale {scale}')
     c = 3 if m[1] == b'PF' else 1
     n = w * h * c * 4
     body = data[m.end():m.end() + n]
-    if len(body) < n: raise DatasetError(f'{path}: truncated PFM data: {len(body)} bytes, expected {n} for {w}x{h}x{c} float32')
-    a = np.frombuffer(body, dtype='<f4' if scale < 0 else '>f4').reshape(h, w, c)[::-1]  # bottom-up -> top-down
+    if len(body) < n:
+        raise DatasetError(f'{path}: truncated PFM data: {len(body)} bytes, expected {n} for '
+                           f'{w}x{h}x{c} float32')
+    a = (np.frombuffer(body, dtype='<f4' if scale < 0 else '>f4')
+         .reshape(h, w, c)[::-1])                                  # bottom-up -> top-down
     a = a.astype(np.float32)
     return a[..., 0] if c == 1 else a
 
+# %% ../nbs/94_formats.ipynb #bcb74317
 def write_pfm(path, a, little_endian: bool = True) -> Path:
-    "Write float array `a` `[H, W]` or `[H, W, 3]` as PFM (rows bottom to top; scale -1 = little endian)."
+    ("Write float array `a` `[H, W]` or `[H, W, 3]` as PFM (rows bottom to top; scale -1 = little "
+     "endian).")
     a = np.asarray(a, dtype=np.float32)
     if not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] in (1, 3))):
-        raise DatasetError(f'write_pfm({path}): expected an [H, W] or [H, W, 3] array, got shape {a.shape}')
+        raise DatasetError(f'write_pfm({path}): expected an [H, W] or [H, W, 3] array, got shape '
+                           f'{a.shape}')
     if a.ndim == 3 and a.shape[2] == 1: a = a[..., 0]
     h, w = a.shape[:2]
     head = f"{'PF' if a.ndim == 3 else 'Pf'}\n{w} {h}\n{-1.0 if little_endian else 1.0}\n".encode()
     path = Path(path); path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(head + np.ascontiguousarray(a[::-1]).astype('<f4' if little_endian else '>f4').tobytes())
+    path.write_bytes(head + np.ascontiguousarray(a[::-1])
+                     .astype('<f4' if little_endian else '>f4').tobytes())
     return path
 
 # %% ../nbs/94_formats.ipynb #f29395c2
@@ -85,47 +98,61 @@ def _decode(path, what: str = 'image') -> np.ndarray:
     "cv2.imread(path, IMREAD_UNCHANGED), with clear errors for missing or undecodable files."
     path = _file(path, what)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None: raise DatasetError(f'{path}: cannot decode the {what} (corrupt or not an image)')
+    if img is None:
+        raise DatasetError(f'{path}: cannot decode the {what} (corrupt or not an image)')
     return img
 
+# %% ../nbs/94_formats.ipynb #8011b93d
 def image_to_tensor(img: np.ndarray, source: str = 'image') -> torch.Tensor:
     "An OpenCV image (grey, BGR or BGRA; 8 or 16 bit) as float32 RGB `[3, H, W]` in [0, 1]."
     if img.ndim == 3 and img.shape[2] == 1: img = img[..., 0]
     if img.ndim == 2: img = np.repeat(img[..., None], 3, axis=2)            # grey -> 3 channels
     elif img.ndim == 3 and img.shape[2] in (3, 4): img = img[..., 2::-1]    # BGR(A) -> RGB
-    else: raise DatasetError(f'{source}: expected 1, 3 or 4 channels, got an array of shape {img.shape}')
+    else:
+        raise DatasetError(f'{source}: expected 1, 3 or 4 channels, got an array of shape '
+                           f'{img.shape}')
     if img.dtype == np.uint8: x = img.astype(np.float32) / 255
     elif img.dtype == np.uint16: x = img.astype(np.float32) / 65535
     else: raise DatasetError(f'{source}: expected an 8- or 16-bit image, got {img.dtype}')
     return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))   # [3, H, W]
 
+# %% ../nbs/94_formats.ipynb #d58dc9dc
 def read_image(path) -> torch.Tensor:
     "An 8/16-bit PNG/JPG (grey, RGB, RGBA) as float32 RGB `[3, H, W]` in [0, 1]."
     return image_to_tensor(_decode(path), str(path))
 
+# %% ../nbs/94_formats.ipynb #357c3992
 def read_png16(path, scale: float = 256.0, what: str = '16-bit PNG') -> np.ndarray:
     "A single-channel uint16 PNG as float32 `value / scale` `[H, W]` (0 stays 0)."
     img = _decode(path, what)
     if img.dtype != np.uint16 or img.ndim != 2:
-        raise DatasetError(f'{path}: expected a single-channel 16-bit PNG, got {img.dtype} with shape {img.shape}')
+        raise DatasetError(f'{path}: expected a single-channel 16-bit PNG, got {img.dtype} with '
+                           f'shape {img.shape}')
     return img.astype(np.float32) / scale
 
+# %% ../nbs/94_formats.ipynb #7b615256
 def write_png16(path, x, scale: float = 256.0, valid=None) -> Path:
-    "Write `x` `[H, W]` as uint16 PNG of round(x * scale); 0 where `valid` is False or x is not finite."
+    ("Write `x` `[H, W]` as uint16 PNG of round(x * scale); 0 where `valid` is False or x is not "
+     "finite.")
     x = np.asarray(x, np.float64)
     ok = np.isfinite(x) & (x > 0) & (True if valid is None else np.asarray(valid, bool))
     v = np.where(ok, np.round(np.where(ok, x, 0) * scale), 0)
-    if v.max(initial=0) > 65535: raise DatasetError(f'write_png16({path}): value {x[ok].max():.2f} exceeds 65535/{scale:g}')
-    v = np.where(ok, np.maximum(v, 1), 0).astype(np.uint16)   # a valid value never rounds to the "invalid" 0
+    if v.max(initial=0) > 65535:
+        raise DatasetError(f'write_png16({path}): value {x[ok].max():.2f} exceeds '
+                           f'65535/{scale:g}')
+    v = np.where(ok, np.maximum(v, 1), 0).astype(np.uint16)   # a valid value never rounds to 0
     path = Path(path); path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), v): raise DatasetError(f'{path}: cannot write the PNG')
     return path
 
+# %% ../nbs/94_formats.ipynb #316f949f
 def read_kitti_disp(path) -> tuple[np.ndarray, np.ndarray]:
-    "A KITTI disparity PNG (uint16, d = value/256, 0 = invalid) as (disp float32 [H, W], valid bool [H, W])."
+    ("A KITTI disparity PNG (uint16, d = value/256, 0 = invalid) as (disp float32 [H, W], valid "
+     "bool [H, W]).")
     d = read_png16(path, 256.0, 'KITTI disparity PNG')
     return d, d > 0
 
+# %% ../nbs/94_formats.ipynb #8ad67c29
 def write_kitti_disp(path, disp, valid=None) -> Path:
     "Write `disp` `[H, W]` in the KITTI format (uint16 value = round(256 d), 0 where invalid)."
     return write_png16(path, disp, 256.0, valid)
@@ -137,10 +164,12 @@ def _fs_value(node):
     if node.isInt() or node.isReal(): return float(node.real())
     m = node.mat()
     if m is not None: return np.asarray(m, np.float64)
-    if node.isSeq(): return np.asarray([_fs_value(node.at(i)) for i in range(node.size())], np.float64)
+    if node.isSeq():
+        return np.asarray([_fs_value(node.at(i)) for i in range(node.size())], np.float64)
     if node.isMap(): return {k: _fs_value(node.getNode(k)) for k in node.keys()}
     return None
 
+# %% ../nbs/94_formats.ipynb #f0fd4897
 def _json_value(v):
     "A FileStorage-JSON value as a float64 array, float, str or dict."
     if isinstance(v, dict) and v.get('type_id') == 'opencv-matrix':
@@ -150,41 +179,54 @@ def _json_value(v):
     if isinstance(v, (int, float)) and not isinstance(v, bool): return float(v)
     return v
 
+# %% ../nbs/94_formats.ipynb #60439f1a
 def _require(calib: dict, path, keys) -> dict:
     "Check each key (or tuple of alternatives) is in `calib`; error naming `path` and the key."
     for k in keys:
         alts = (k,) if isinstance(k, str) else tuple(k)
         if not any(a in calib for a in alts):
-            raise DatasetError(f"{path}: calibration is missing the key {alts[0]!r}" + (f" (or {', '.join(map(repr, alts[1:]))})" if len(alts) > 1 else ''))
+            raise DatasetError(f"{path}: calibration is missing the key {alts[0]!r}"
+                               + (f" (or {', '.join(map(repr, alts[1:]))})" if len(alts) > 1
+                                  else ''))
     return calib
 
+# %% ../nbs/94_formats.ipynb #18bee4fe
 def read_filestorage(path, required=()) -> dict:
-    "An OpenCV FileStorage calibration (YAML with `%YAML:1.0`, or JSON) as {key: array/float/str}."
+    ("An OpenCV FileStorage calibration (YAML with `%YAML:1.0`, or JSON) as {key: "
+     "array/float/str}.")
     path = _file(path, 'calibration file')
     if path.suffix.lower() == '.json':
-        try: return _require({k: _json_value(v) for k, v in json.loads(path.read_text()).items()}, path, required)
-        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError): pass   # not plain JSON: let OpenCV try
-        except (KeyError, TypeError, ValueError) as e: raise DatasetError(f'{path}: bad opencv-matrix entry ({e})') from None
+        try: return _require({k: _json_value(v) for k, v in json.loads(path.read_text()).items()},
+                             path, required)
+        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+            pass                                              # not plain JSON: let OpenCV try
+        except (KeyError, TypeError, ValueError) as e:
+            raise DatasetError(f'{path}: bad opencv-matrix entry ({e})') from None
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
         ok = fs.isOpened()
         out = {k: _fs_value(fs.getNode(k)) for k in fs.root().keys()} if ok else None
         fs.release()
-    except Exception as e: raise DatasetError(f'{path}: not a valid OpenCV FileStorage file ({str(e).strip().splitlines()[-1]})') from None
+    except Exception as e:
+        raise DatasetError(f'{path}: not a valid OpenCV FileStorage file '
+                           f'({str(e).strip().splitlines()[-1]})') from None
     if not ok: raise DatasetError(f'{path}: not a valid OpenCV FileStorage file')
     return _require(out, path, required)
 
+# %% ../nbs/94_formats.ipynb #1e4dea42
 def write_filestorage(path, values: dict) -> Path:
-    "Write {key: array or float} with cv2.FileStorage (`.yaml`/`.yml`: `%YAML:1.0` header; `.json`: JSON)."
+    ("Write {key: array or float} with cv2.FileStorage (`.yaml`/`.yml`: `%YAML:1.0` header; "
+     "`.json`: JSON).")
     path = Path(path); path.parent.mkdir(parents=True, exist_ok=True)
     flags = cv2.FILE_STORAGE_WRITE
-    if path.suffix.lower() in ('.yaml', '.yml'): flags |= getattr(cv2, 'FILE_STORAGE_FORMAT_YAML_1_0', 0)
+    if path.suffix.lower() in ('.yaml', '.yml'):
+        flags |= getattr(cv2, 'FILE_STORAGE_FORMAT_YAML_1_0', 0)
     fs = cv2.FileStorage(str(path), flags)
     for k, v in values.items(): fs.write(k, np.asarray(v, np.float64) if np.ndim(v) else float(v))
     fs.release()
     return path
 
-# %% ../nbs/94_formats.ipynb #f0fd4897
+# %% ../nbs/94_formats.ipynb #f2cbfaba
 def read_calib_txt(path, required=('cam0', 'baseline')) -> dict:
     "A Middlebury/ETH3D `calib.txt` (`key=value`, matrices `[a b c; d e f; g h i]`) as a dict."
     path = _file(path, 'calib.txt')
@@ -194,11 +236,13 @@ def read_calib_txt(path, required=('cam0', 'baseline')) -> dict:
         if '=' not in line: raise DatasetError(f'{path}: line {i} is not key=value: {line!r}')
         k, v = (s.strip() for s in line.split('=', 1))
         try:
-            if v.startswith('['): out[k] = np.array([[float(x) for x in r.split()] for r in v.strip('[]').split(';')])
+            if v.startswith('['):
+                out[k] = np.array([[float(x) for x in r.split()] for r in v.strip('[]').split(';')])
             else: out[k] = float(v)
         except ValueError: out[k] = v
     return _require(out, path, required)
 
+# %% ../nbs/94_formats.ipynb #dfd9992e
 def read_kitti_calib(path, required=('P0', 'P1', 'P2', 'P3')) -> dict:
     "A KITTI `calib/xxxxxx.txt` as {'P0': 3x4, ...} float64 arrays."
     path = _file(path, 'KITTI calibration')
@@ -207,15 +251,18 @@ def read_kitti_calib(path, required=('P0', 'P1', 'P2', 'P3')) -> dict:
         if ':' not in line: continue
         k, v = line.split(':', 1)
         try: vals = np.array([float(x) for x in v.split()])
-        except ValueError: raise DatasetError(f'{path}: line {i} ({k.strip()}) has non-numbers') from None
+        except ValueError:
+            raise DatasetError(f'{path}: line {i} ({k.strip()}) has non-numbers') from None
         out[k.strip()] = vals.reshape(3, 4) if vals.size == 12 else vals
     return _require(out, path, required)
 
+# %% ../nbs/94_formats.ipynb #dbd5c582
 def q_matrix(f: float, cx: float, cy: float, baseline: float, doffs: float = 0.0) -> np.ndarray:
-    "The reprojection matrix Q (OpenCV convention) as numpy: Z = f·baseline/(d + doffs); see `bsdual.data.stereo_Q`."
+    ("The reprojection matrix Q (OpenCV convention) as numpy: Z = f·baseline/(d + doffs); see "
+     "`bsdual.data.stereo_Q`.")
     return stereo_Q(f, baseline, cx, cy, doffs).numpy()
 
-# %% ../nbs/94_formats.ipynb #18bee4fe
+# %% ../nbs/94_formats.ipynb #a3fb727a
 def _gt(d, v, source):
     "Clean a disparity map: (float32 tensor 0 where invalid, bool tensor valid)."
     d = np.asarray(d, np.float32)
@@ -223,23 +270,32 @@ def _gt(d, v, source):
     if v is not None: ok &= np.asarray(v, bool)
     return torch.from_numpy(np.where(ok, d, 0).astype(np.float32)), torch.from_numpy(ok)
 
-def make_sample(name: str, left: torch.Tensor, right: torch.Tensor, disp=None, valid=None, valid_noc=None,
-                disp_right=None, valid_right=None, f=None, baseline=None, doffs=None, Q=None, source: str = '') -> dict:
-    "The sample dict of the data contract, with size checks and the GT rules (0 / False where invalid)."
+# %% ../nbs/94_formats.ipynb #788fb2ed
+def make_sample(name: str, left: torch.Tensor, right: torch.Tensor, disp=None, valid=None,
+                valid_noc=None, disp_right=None, valid_right=None, f=None, baseline=None,
+                doffs=None, Q=None, source: str = '') -> dict:
+    ("The sample dict of the data contract, with size checks and the GT rules (0 / False where "
+     "invalid).")
     src = source or name
     for k, x in (('left', left), ('right', right)):
-        if x.ndim != 3 or x.shape[0] != 3: raise DatasetError(f'{src}: {k} image must be [3, H, W], got {tuple(x.shape)}')
+        if x.ndim != 3 or x.shape[0] != 3:
+            raise DatasetError(f'{src}: {k} image must be [3, H, W], got {tuple(x.shape)}')
     if left.shape != right.shape:
-        raise DatasetError(f'{src}: left/right size mismatch: {left.shape[2]}x{left.shape[1]} vs {right.shape[2]}x{right.shape[1]} (W x H)')
+        raise DatasetError(f'{src}: left/right size mismatch: {left.shape[2]}x{left.shape[1]} vs '
+                           f'{right.shape[2]}x{right.shape[1]} (W x H)')
     hw = tuple(left.shape[1:])
     s = {'left': left.float().contiguous(), 'right': right.float().contiguous()}
-    for k, x in (('disp', disp), ('valid', valid), ('valid_noc', valid_noc), ('disp_right', disp_right), ('valid_right', valid_right)):
+    for k, x in (('disp', disp), ('valid', valid), ('valid_noc', valid_noc),
+                 ('disp_right', disp_right), ('valid_right', valid_right)):
         if x is not None and tuple(np.shape(x)) != hw:
-            raise DatasetError(f'{src}: {k} has size {np.shape(x)[1]}x{np.shape(x)[0]} but the images are {hw[1]}x{hw[0]} (W x H)')
+            raise DatasetError(f'{src}: {k} has size {np.shape(x)[1]}x{np.shape(x)[0]} but the '
+                               f'images are {hw[1]}x{hw[0]} (W x H)')
     if disp is not None:
         s['disp'], s['valid'] = _gt(disp, valid, src)
-        if valid_noc is not None: s['valid_noc'] = torch.from_numpy(np.asarray(valid_noc, bool)) & s['valid']
-        if disp_right is not None: s['disp_right'], s['valid_right'] = _gt(disp_right, valid_right, src)
+        if valid_noc is not None:
+            s['valid_noc'] = torch.from_numpy(np.asarray(valid_noc, bool)) & s['valid']
+        if disp_right is not None:
+            s['disp_right'], s['valid_right'] = _gt(disp_right, valid_right, src)
     for k, v in (('f', f), ('baseline', baseline), ('doffs', doffs)):
         if v is not None: s[k] = float(v)
     if Q is not None: s['Q'] = torch.as_tensor(np.asarray(Q, np.float64))
@@ -248,18 +304,24 @@ def make_sample(name: str, left: torch.Tensor, right: torch.Tensor, disp=None, v
 
 # %% ../nbs/94_formats.ipynb #38ec077e
 class StereoDataset(Dataset):
-    "Base of the real-dataset loaders: `items` (one per sample) listed up front, `load(item)` per sample."
+    ("Base of the real-dataset loaders: `items` (one per sample) listed up front, `load(item)` per "
+     "sample.")
     def __init__(self, items: list, labelled: bool, root):
         self.items, self.labelled, self.root = list(items), labelled, Path(root)
-        if not self.items: raise DatasetError(f'{self.root}: no {type(self).__name__} samples found for this selection')
+        if not self.items:
+            raise DatasetError(f'{self.root}: no {type(self).__name__} samples found for this '
+                               'selection')
     def __len__(self): return len(self.items)
     def __getitem__(self, i: int) -> dict:
-        if not -len(self) <= i < len(self): raise IndexError(f'{type(self).__name__} index {i} out of range ({len(self)} samples)')
+        if not -len(self) <= i < len(self):
+            raise IndexError(f'{type(self).__name__} index {i} out of range ({len(self)} samples)')
         return self.load(self.items[i])
     def load(self, item) -> dict: raise NotImplementedError
     @property
     def names(self) -> list[str]: return [it['name'] for it in self.items]
-    def __repr__(self): return f"{type(self).__name__}({str(self.root)!r}, {len(self)} {'labelled' if self.labelled else 'unlabelled'} samples)"
+    def __repr__(self):
+        return (f"{type(self).__name__}({str(self.root)!r}, {len(self)} "
+                f"{'labelled' if self.labelled else 'unlabelled'} samples)")
 
 # %% ../nbs/94_formats.ipynb #8288a627
 def _texture(h, w, rng):
@@ -268,21 +330,29 @@ def _texture(h, w, rng):
     t = (t - t.min()) / (t.max() - t.min() + 1e-6)
     return np.clip(0.15 + 0.75 * t * np.array([1.0, 0.55, 0.5], np.float32), 0, 1)
 
+# %% ../nbs/94_formats.ipynb #82dddcb9
 def _imwrite(path, img) -> Path:
     "cv2.imwrite that creates the folder and fails loudly."
     path = Path(path); path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), img): raise DatasetError(f'{path}: cannot write the image')
     return path
 
-def example_scene(height: int = 48, width: int = 64, seed: int = 0, dmin: float = 3.0, dmax: float = 12.0):
-    "A rectified pair (RGB uint8 [H, W, 3] each) with exact left and right disparity (float32 [H, W])."
+# %% ../nbs/94_formats.ipynb #aea18229
+def example_scene(height: int = 48, width: int = 64, seed: int = 0, dmin: float = 3.0,
+                  dmax: float = 12.0):
+    ("A rectified pair (RGB uint8 [H, W, 3] each) with exact left and right disparity (float32 "
+     "[H, W]).")
     rng = np.random.default_rng(seed)
     y, x = np.mgrid[:height, :width].astype(np.float32)
     ax, ay = rng.uniform(0.2, 0.8, 2)
-    d = ax * x / width + ay * y / height + 0.6 * np.exp(-((x - width * rng.uniform(0.3, 0.7)) ** 2 + (y - height / 2) ** 2) / (0.05 * width * width))
-    d = (dmin + (dmax - dmin) * (d - d.min()) / (d.max() - d.min())).astype(np.float32)     # [H, W] in [dmin, dmax]
+    d = ax * x / width + ay * y / height + 0.6 * np.exp(
+        -((x - width * rng.uniform(0.3, 0.7)) ** 2 + (y - height / 2) ** 2)
+        / (0.05 * width * width))
+    d = (dmin + (dmax - dmin) * (d - d.min())
+         / (d.max() - d.min())).astype(np.float32)                 # [H, W] in [dmin, dmax]
     dr = d.copy()
-    for _ in range(8): dr = cv2.remap(d, x + dr, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)  # d_R(x) = d_L(x + d_R(x))
+    for _ in range(8):                                              # d_R(x) = d_L(x + d_R(x))
+        dr = cv2.remap(d, x + dr, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     tex = _texture(height, width + int(dmax) + 2, rng)
     left = tex[:, :width]
     right = cv2.remap(tex, x + dr, y, cv2.INTER_LINEAR)
@@ -290,55 +360,73 @@ def example_scene(height: int = 48, width: int = 64, seed: int = 0, dmin: float 
     return u8(left), u8(right), d, dr.astype(np.float32)
 
 # %% ../nbs/94_formats.ipynb #b898d182
-SCARED_CALIB_NAMES = ('endoscope_calibration.yaml', 'camera_calibration.yaml', 'endoscope_calibration.yml', 'camera_calibration.yml')
-SCARED_SUBJECTS = (1, 2, 3, 6, 7)    # the labelled subjects of the paper's 5-fold CV (4 and 5 excluded)
+SCARED_CALIB_NAMES = ('endoscope_calibration.yaml', 'camera_calibration.yaml',
+                      'endoscope_calibration.yml', 'camera_calibration.yml')
+SCARED_SUBJECTS = (1, 2, 3, 6, 7)    # labelled subjects of the paper's 5-fold CV (4, 5 excluded)
 SCARED_TEST_SUBJECTS = (8, 9)
 
 def read_scared_depth(path) -> np.ndarray:
-    "A SCARED depth TIFF as float32 [H, W, 3] (X, Y, Z mm, left camera frame), NaN where unknown (NaN or z <= 0)."
+    ("A SCARED depth TIFF as float32 [H, W, 3] (X, Y, Z mm, left camera frame), NaN where unknown "
+     "(NaN or z <= 0).")
     path = _file(path, 'SCARED depth TIFF')
     try: xyz = tifffile.imread(str(path))
     except Exception as e: raise DatasetError(f'{path}: cannot read the TIFF ({e})') from None
-    if xyz.ndim != 3 or xyz.shape[2] != 3: raise DatasetError(f'{path}: expected an H x W x 3 (X, Y, Z) TIFF, got shape {xyz.shape}')
+    if xyz.ndim != 3 or xyz.shape[2] != 3:
+        raise DatasetError(f'{path}: expected an H x W x 3 (X, Y, Z) TIFF, got shape {xyz.shape}')
     xyz = xyz.astype(np.float32)
     xyz[~np.isfinite(xyz).all(2) | (xyz[..., 2] <= 0)] = np.nan
     return xyz
 
+# %% ../nbs/94_formats.ipynb #2895422e
 def write_scared_depth(path, xyz) -> Path:
     "Write an [H, W, 3] float32 XYZ map as SCARED does (3 samples per pixel, float32 TIFF)."
     path = Path(path); path.parent.mkdir(parents=True, exist_ok=True)
-    tifffile.imwrite(str(path), np.asarray(xyz, np.float32), photometric='rgb', planarconfig='contig')
+    tifffile.imwrite(str(path), np.asarray(xyz, np.float32), photometric='rgb',
+                     planarconfig='contig')
     return path
 
+# %% ../nbs/94_formats.ipynb #fb02a4ef
 def read_scared_calib(path) -> dict:
     "A SCARED calibration (FileStorage YAML) as {'K1', 'D1', 'K2', 'D2', 'R', 'T'} float64 arrays."
     c = read_filestorage(path, required=[('M1', 'K1'), 'D1', ('M2', 'K2'), 'D2', 'R', 'T'])
-    out = {'K1': c.get('M1', c.get('K1')), 'D1': c['D1'], 'K2': c.get('M2', c.get('K2')), 'D2': c['D2'], 'R': c['R'], 'T': c['T']}
+    out = {'K1': c.get('M1', c.get('K1')), 'D1': c['D1'], 'K2': c.get('M2', c.get('K2')),
+           'D2': c['D2'], 'R': c['R'], 'T': c['T']}
     for k in out:
-        if not isinstance(out[k], np.ndarray): raise DatasetError(f'{path}: calibration key {k!r} is not a matrix')
-    if out['R'].size == 3: out['R'] = cv2.Rodrigues(out['R'].reshape(3, 1))[0]       # rotation vector -> matrix
+        if not isinstance(out[k], np.ndarray):
+            raise DatasetError(f'{path}: calibration key {k!r} is not a matrix')
+    if out['R'].size == 3: out['R'] = cv2.Rodrigues(out['R'].reshape(3, 1))[0]   # vector -> matrix
     for k, n in (('K1', 9), ('K2', 9), ('R', 9), ('T', 3)):
-        if out[k].size != n: raise DatasetError(f'{path}: calibration key {k!r} has {out[k].size} values, expected {n}')
-    return {'K1': out['K1'].reshape(3, 3), 'D1': out['D1'].reshape(1, -1), 'K2': out['K2'].reshape(3, 3),
-            'D2': out['D2'].reshape(1, -1), 'R': out['R'].reshape(3, 3), 'T': out['T'].reshape(3, 1)}
+        if out[k].size != n:
+            raise DatasetError(f'{path}: calibration key {k!r} has {out[k].size} values, '
+                               f'expected {n}')
+    return {'K1': out['K1'].reshape(3, 3), 'D1': out['D1'].reshape(1, -1),
+            'K2': out['K2'].reshape(3, 3), 'D2': out['D2'].reshape(1, -1),
+            'R': out['R'].reshape(3, 3), 'T': out['T'].reshape(3, 1)}
 
-# %% ../nbs/94_formats.ipynb #2895422e
+# %% ../nbs/94_formats.ipynb #c278ca47
 def stereo_rectify(calib: dict, size: tuple[int, int], alpha: float = 0.0) -> dict:
-    "Rectification of a calibrated pair of image `size` (W, H): R1, R2, P1, P2, Q, maps, f, baseline, doffs."
-    R1, R2, P1, P2, Q = cv2.stereoRectify(calib['K1'], calib['D1'], calib['K2'], calib['D2'], tuple(size), calib['R'], calib['T'],
+    ("Rectification of a calibrated pair of image `size` (W, H): R1, R2, P1, P2, Q, maps, f, "
+     "baseline, doffs.")
+    R1, R2, P1, P2, Q = cv2.stereoRectify(calib['K1'], calib['D1'], calib['K2'], calib['D2'],
+                                          tuple(size), calib['R'], calib['T'],
                                           flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha)[:5]
-    if abs(P2[1, 3]) > abs(P2[0, 3]): raise DatasetError('stereo_rectify: vertical stereo (cameras stacked vertically) is not supported')
+    if abs(P2[1, 3]) > abs(P2[0, 3]):
+        raise DatasetError('stereo_rectify: vertical stereo (cameras stacked vertically) is not '
+                           'supported')
     m1 = cv2.initUndistortRectifyMap(calib['K1'], calib['D1'], R1, P1, tuple(size), cv2.CV_16SC2)
     m2 = cv2.initUndistortRectifyMap(calib['K2'], calib['D2'], R2, P2, tuple(size), cv2.CV_16SC2)
     f = float(P1[0, 0])
-    return {'R1': R1, 'R2': R2, 'P1': P1, 'P2': P2, 'Q': Q, 'map1': m1, 'map2': m2, 'size': tuple(size), 'calib': calib,
-            'f': f, 'baseline': abs(float(P2[0, 3] / P2[0, 0])), 'doffs': float(P2[0, 2] - P1[0, 2])}
+    return {'R1': R1, 'R2': R2, 'P1': P1, 'P2': P2, 'Q': Q, 'map1': m1, 'map2': m2,
+            'size': tuple(size), 'calib': calib, 'f': f,
+            'baseline': abs(float(P2[0, 3] / P2[0, 0])), 'doffs': float(P2[0, 2] - P1[0, 2])}
 
+# %% ../nbs/94_formats.ipynb #b2a210ad
 def rectify_pair(left: np.ndarray, right: np.ndarray, rect: dict) -> tuple[np.ndarray, np.ndarray]:
     "Rectify two raw images with the maps of `stereo_rectify` (bilinear, black outside)."
     return (cv2.remap(left, *rect['map1'], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
             cv2.remap(right, *rect['map2'], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
 
+# %% ../nbs/94_formats.ipynb #b6233a78
 def _splat(u, v, d, shape):
     "Write d at the rounded (u, v), the largest d (nearest point) winning; NaN elsewhere."
     h, w = shape
@@ -349,23 +437,30 @@ def _splat(u, v, d, shape):
     out[~np.isfinite(out)] = np.nan
     return out.reshape(h, w)
 
-def depth_to_disparity(xyz: np.ndarray, R1, P1, P2, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    "Left-camera 3D points [..., 3] (NaN = unknown) -> rectified (left, right) disparity [H, W], NaN where unknown."
+# %% ../nbs/94_formats.ipynb #1618a328
+def depth_to_disparity(xyz: np.ndarray, R1, P1, P2,
+                       shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    ("Left-camera 3D points [..., 3] (NaN = unknown) -> rectified (left, right) disparity [H, W], "
+     "NaN where unknown.")
     p = xyz.reshape(-1, 3).astype(np.float64)
-    p = p[np.isfinite(p).all(1) & (p[:, 2] > 0)] @ np.asarray(R1).T      # [N, 3] in the rectified left frame
+    p = p[np.isfinite(p).all(1) & (p[:, 2] > 0)] @ np.asarray(R1).T   # [N, 3], rectified left frame
     ph = np.c_[p, np.ones(len(p))]
-    a, b = ph @ np.asarray(P1).T, ph @ np.asarray(P2).T                    # [N, 3] homogeneous pixels
+    a, b = ph @ np.asarray(P1).T, ph @ np.asarray(P2).T                 # [N, 3] homogeneous pixels
     z = a[:, 2]
     uL, vL, uR, vR = a[:, 0] / z, a[:, 1] / z, b[:, 0] / b[:, 2], b[:, 1] / b[:, 2]
     d = np.where(z > 0, uL - uR, np.nan)
     return _splat(uL, vL, d, shape), _splat(uR, vR, d, shape)
 
+# %% ../nbs/94_formats.ipynb #5df611da
 def depth_to_disparity_remap(xyz: np.ndarray, rect: dict) -> np.ndarray:
-    "Dense variant (left view only): each rectified pixel takes the 3D point at its source pixel (nearest), d = f B / Z'."
+    ("Dense variant (left view only): each rectified pixel takes the 3D point at its source pixel "
+     "(nearest), d = f B / Z'.")
     c = rect['calib']
-    mx, my = cv2.initUndistortRectifyMap(c['K1'], c['D1'], rect['R1'], rect['P1'], rect['size'], cv2.CV_32FC1)
-    p = cv2.remap(np.asarray(xyz, np.float32), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=(np.nan,) * 4)
-    z = p.reshape(-1, 3).astype(np.float64) @ np.asarray(rect['R1'])[2]          # Z' in the rectified left frame
+    mx, my = cv2.initUndistortRectifyMap(c['K1'], c['D1'], rect['R1'], rect['P1'], rect['size'],
+                                         cv2.CV_32FC1)
+    p = cv2.remap(np.asarray(xyz, np.float32), mx, my, cv2.INTER_NEAREST,
+                  borderMode=cv2.BORDER_CONSTANT, borderValue=(np.nan,) * 4)
+    z = p.reshape(-1, 3).astype(np.float64) @ np.asarray(rect['R1'])[2]   # Z', rectified left frame
     with np.errstate(divide='ignore', invalid='ignore'):
         d = np.where(z > 0, -rect['P2'][0, 3] / z - (rect['P2'][0, 2] - rect['P1'][0, 2]), np.nan)
     return d.reshape(p.shape[:2]).astype(np.float32)
@@ -379,16 +474,20 @@ def _numbered(folder: Path, prefix: str) -> dict:
         if m and p.is_dir(): out[int(m[1])] = p
     return out
 
+# %% ../nbs/94_formats.ipynb #1e5b4002
 def scared_subjects(split: str = 'train', fold=None):
-    "Subjects of a split: the paper's 5-fold CV over SCARED_SUBJECTS (`fold` 0-4), test = 8, 9; 'all' -> None."
+    ("Subjects of a split: the paper's 5-fold CV over SCARED_SUBJECTS (`fold` 0-4), test = 8, 9; "
+     "'all' -> None.")
     if fold is not None and not 0 <= int(fold) < len(SCARED_SUBJECTS):
         raise DatasetError(f'scared: fold must be 0..{len(SCARED_SUBJECTS) - 1}, got {fold}')
     if split == 'all': return None
-    if split == 'train': return tuple(s for i, s in enumerate(SCARED_SUBJECTS) if fold is None or i != int(fold))
+    if split == 'train':
+        return tuple(s for i, s in enumerate(SCARED_SUBJECTS) if fold is None or i != int(fold))
     if split in ('val', 'test') and fold is not None: return (SCARED_SUBJECTS[int(fold)],)
     if split == 'test': return SCARED_TEST_SUBJECTS
     raise DatasetError(f"scared: unknown split {split!r} (train, val (needs fold), test, all)")
 
+# %% ../nbs/94_formats.ipynb #b2fbc8f1
 def _video_frames(path: Path) -> int:
     "Number of frames of a video (counted by decoding when the container does not say)."
     cap = cv2.VideoCapture(str(path))
@@ -400,55 +499,79 @@ def _video_frames(path: Path) -> int:
     cap.release()
     return n
 
-# %% ../nbs/94_formats.ipynb #1e5b4002
+# %% ../nbs/94_formats.ipynb #07471346
+def _check_scared_options(gt: str, source: str, labelled: bool, missing_gt: str):
+    "A `DatasetError` for a bad `gt`, `source` or `missing_gt`, or video frames asked with GT."
+    if gt not in ('splat', 'remap'):
+        raise DatasetError(f"scared: gt must be 'splat' or 'remap', got {gt!r}")
+    if source not in ('keyframes', 'video'):
+        raise DatasetError(f"scared: source must be 'keyframes' or 'video', got {source!r}")
+    if labelled and source == 'video':
+        raise DatasetError('scared: video frames have no ground truth (use labelled=False)')
+    if missing_gt not in ('skip', 'error'):
+        raise DatasetError(f"scared: missing_gt must be 'skip' or 'error', got {missing_gt!r}")
+
+# %% ../nbs/94_formats.ipynb #b7a4ee68
+def _scared_folders(root: Path) -> dict:
+    "{N: folder} of the dataset_N folders of a SCARED root (or of `root` itself, a dataset_N)."
+    found = (_numbered(root, 'dataset') if not re.fullmatch(r'dataset_?\d+', root.name)
+             else {int(re.sub(r'\D', '', root.name)): root})
+    for sub in sorted(p for p in root.iterdir() if p.is_dir() and p not in found.values()):
+        for n, p in _numbered(sub, 'dataset').items():
+            found.setdefault(n, p)                                  # e.g. root/train/dataset_1
+    return found
+
+# %% ../nbs/94_formats.ipynb #e67f16b3
+def _scared_items(found: dict, want, keyframes, source: str, labelled: bool, missing_gt: str):
+    "(items, skipped files) of the keyframes of subjects `want` (their video for source='video')."
+    items, skipped = [], []
+    for s in want:
+        kfs = _numbered(found[s], 'keyframe')
+        for k in sorted(kfs) if keyframes is None else [int(k) for k in keyframes]:
+            if k not in kfs: raise DatasetError(f'{found[s]}: no keyframe_{k} folder')
+            kf = kfs[k]
+            it = {'name': f'dataset_{s}/keyframe_{k}', 'subject': s, 'dir': kf,
+                  'calib': _first(kf, SCARED_CALIB_NAMES, 'SCARED calibration')}
+            if source == 'video':
+                it['video'] = kf/'data'/'rgb.mp4'
+                if not it['video'].is_file(): skipped.append(str(it['video'])); continue
+                items.append(it); continue
+            it['left'], it['right'] = (_file(kf/'Left_Image.png', 'left image'),
+                                       _file(kf/'Right_Image.png', 'right image'))
+            if labelled:
+                it['depth'] = kf/'left_depth_map.tiff'
+                if not it['depth'].is_file():
+                    if missing_gt == 'error': _file(it['depth'], 'SCARED depth TIFF (ground truth)')
+                    skipped.append(str(it['depth'])); continue
+            items.append(it)
+    return items, skipped
+
+# %% ../nbs/94_formats.ipynb #e39c5b45
 class SCARED(StereoDataset):
-    "SCARED keyframes (labelled: rectified pair + disparity from the depth TIFF) or video frames (unlabelled)."
-    def __init__(self, root, split: str = 'train', labelled: bool = True, subjects=None, keyframes=None, fold=None,
-                 source=None, frames_per_subject=250, alpha: float = 0.0, right_gt: bool = True, missing_gt: str = 'skip', gt: str = 'splat'):
+    ("SCARED keyframes (labelled: rectified pair + disparity from the depth TIFF) or video frames "
+     "(unlabelled).")
+    def __init__(self, root, split: str = 'train', labelled: bool = True, subjects=None,
+                 keyframes=None, fold=None, source=None, frames_per_subject=250,
+                 alpha: float = 0.0, right_gt: bool = True, missing_gt: str = 'skip',
+                 gt: str = 'splat'):
         root = _dir(root, 'SCARED root folder')
-        if gt not in ('splat', 'remap'): raise DatasetError(f"scared: gt must be 'splat' or 'remap', got {gt!r}")
         self.alpha, self.right_gt, self.gt, self._cache = alpha, right_gt, gt, OrderedDict()
         source = source or ('keyframes' if labelled else 'video')
-        if source not in ('keyframes', 'video'): raise DatasetError(f"scared: source must be 'keyframes' or 'video', got {source!r}")
-        if labelled and source == 'video': raise DatasetError('scared: video frames have no ground truth (use labelled=False)')
-        if missing_gt not in ('skip', 'error'): raise DatasetError(f"scared: missing_gt must be 'skip' or 'error', got {missing_gt!r}")
-        found = _numbered(root, 'dataset') if not re.fullmatch(r'dataset_?\d+', root.name) else {int(re.sub(r'\D', '', root.name)): root}
-        for sub in sorted(p for p in root.iterdir() if p.is_dir() and p not in found.values()):
-            for n, p in _numbered(sub, 'dataset').items(): found.setdefault(n, p)       # e.g. root/train/dataset_1
+        _check_scared_options(gt, source, labelled, missing_gt)
+        found = _scared_folders(root)
         want = subjects if subjects is not None else scared_subjects(split, fold)
         want = sorted(found) if want is None else [int(s) for s in want]
         missing = [s for s in want if s not in found]
-        if missing: raise DatasetError(f'{root}: no dataset_{missing[0]} folder (found: {", ".join(f"dataset_{s}" for s in sorted(found)) or "none"})')
-        items, skipped = [], []
-        for s in want:
-            kfs = _numbered(found[s], 'keyframe')
-            for k in sorted(kfs) if keyframes is None else [int(k) for k in keyframes]:
-                if k not in kfs: raise DatasetError(f'{found[s]}: no keyframe_{k} folder')
-                kf = kfs[k]
-                it = {'name': f'dataset_{s}/keyframe_{k}', 'subject': s, 'dir': kf, 'calib': _first(kf, SCARED_CALIB_NAMES, 'SCARED calibration')}
-                if source == 'video':
-                    it['video'] = kf/'data'/'rgb.mp4'
-                    if not it['video'].is_file(): skipped.append(str(it['video'])); continue
-                    items.append(it); continue
-                it['left'], it['right'] = _file(kf/'Left_Image.png', 'left image'), _file(kf/'Right_Image.png', 'right image')
-                if labelled:
-                    it['depth'] = kf/'left_depth_map.tiff'
-                    if not it['depth'].is_file():
-                        if missing_gt == 'error': _file(it['depth'], 'SCARED depth TIFF (ground truth)')
-                        skipped.append(str(it['depth'])); continue
-                items.append(it)
-        if skipped: warnings.warn(f'scared: skipped {len(skipped)} keyframe(s) without {"rgb.mp4" if source == "video" else "a depth TIFF"}: {", ".join(skipped)}')
+        if missing:
+            raise DatasetError(f'{root}: no dataset_{missing[0]} folder (found: '
+                               f'{", ".join(f"dataset_{s}" for s in sorted(found)) or "none"})')
+        items, skipped = _scared_items(found, want, keyframes, source, labelled, missing_gt)
+        if skipped:
+            warnings.warn(f'scared: skipped {len(skipped)} keyframe(s) without '
+                          f'{"rgb.mp4" if source == "video" else "a depth TIFF"}: '
+                          f'{", ".join(skipped)}')
         if source == 'video': items = self._frames(items, frames_per_subject)
         super().__init__(items, labelled, root)
-
-    def _frames(self, kf_items, per_subject):
-        "One item per selected video frame, evenly spaced over each subject's videos."
-        out = []
-        for s in sorted({it['subject'] for it in kf_items}):
-            allf = [(it, j) for it in kf_items if it['subject'] == s for j in range(_video_frames(it['video']))]
-            pick = range(len(allf)) if per_subject is None or per_subject >= len(allf) else np.unique(np.linspace(0, len(allf) - 1, int(per_subject)).round().astype(int))
-            out += [{**allf[i][0], 'frame': allf[i][1], 'name': f"{allf[i][0]['name']}/frame_{allf[i][1]:06d}"} for i in pick]
-        return out
 
     def _rect(self, it, size):
         "Rectification of keyframe `it` for images of `size` (small LRU cache: maps are big)."
@@ -459,248 +582,371 @@ class SCARED(StereoDataset):
         self._cache.move_to_end(key)
         return self._cache[key]
 
-    def _read_frame(self, it):
-        "Video frame `it['frame']` split into (left, right): left is the top half."
-        cap = cv2.VideoCapture(str(it['video']))
-        cap.set(cv2.CAP_PROP_POS_FRAMES, it['frame'])
-        ok, fr = cap.read(); cap.release()
-        if not ok: raise DatasetError(f"{it['video']}: cannot read frame {it['frame']}")
-        if fr.shape[0] % 2: raise DatasetError(f"{it['video']}: frame height {fr.shape[0]} is odd; expected left stacked over right")
-        h = fr.shape[0] // 2
-        return fr[:h], fr[h:]
+# %% ../nbs/94_formats.ipynb #bcac50a3
+def _scared_frames(self: SCARED, kf_items, per_subject):
+    "One item per selected video frame, evenly spaced over each subject's videos."
+    out = []
+    for s in sorted({it['subject'] for it in kf_items}):
+        allf = [(it, j) for it in kf_items if it['subject'] == s
+                for j in range(_video_frames(it['video']))]
+        pick = (range(len(allf)) if per_subject is None or per_subject >= len(allf) else
+                np.unique(np.linspace(0, len(allf) - 1, int(per_subject)).round().astype(int)))
+        out += [{**allf[i][0], 'frame': allf[i][1],
+                 'name': f"{allf[i][0]['name']}/frame_{allf[i][1]:06d}"} for i in pick]
+    return out
 
-    def load(self, it) -> dict:
-        if 'video' in it: L, R = self._read_frame(it); src = f"{it['video']} frame {it['frame']}"
-        else: L, R = _decode(it['left'], 'left image'), _decode(it['right'], 'right image'); src = f"{it['left']} / {it['right']}"
-        if L.shape != R.shape: raise DatasetError(f'{src}: left/right size mismatch: {L.shape[1]}x{L.shape[0]} vs {R.shape[1]}x{R.shape[0]} (W x H)')
-        h, w = L.shape[:2]
-        rect = self._rect(it, (w, h))
-        Lr, Rr = rectify_pair(L, R, rect)
-        kw = dict(f=rect['f'], baseline=rect['baseline'], doffs=rect['doffs'], Q=rect['Q'], source=src)
-        if not self.labelled: return make_sample(it['name'], image_to_tensor(Lr, src), image_to_tensor(Rr, src), **kw)
-        xyz = read_scared_depth(it['depth'])
-        if xyz.shape[:2] != (h, w): raise DatasetError(f"{it['depth']}: depth map is {xyz.shape[1]}x{xyz.shape[0]} but the images are {w}x{h}")
-        dl, dr = depth_to_disparity(xyz, rect['R1'], rect['P1'], rect['P2'], (h, w))
-        if self.gt == 'remap': dl = depth_to_disparity_remap(xyz, rect)
-        return make_sample(it['name'], image_to_tensor(Lr, src), image_to_tensor(Rr, src), dl,
-                           disp_right=dr if self.right_gt else None, **kw)
+SCARED._frames = _scared_frames
 
-# %% ../nbs/94_formats.ipynb #b2fbc8f1
+# %% ../nbs/94_formats.ipynb #c9b6b10e
+def _scared_read_frame(self: SCARED, it):
+    "Video frame `it['frame']` split into (left, right): left is the top half."
+    cap = cv2.VideoCapture(str(it['video']))
+    cap.set(cv2.CAP_PROP_POS_FRAMES, it['frame'])
+    ok, fr = cap.read(); cap.release()
+    if not ok: raise DatasetError(f"{it['video']}: cannot read frame {it['frame']}")
+    if fr.shape[0] % 2:
+        raise DatasetError(f"{it['video']}: frame height {fr.shape[0]} is odd; expected left "
+                           "stacked over right")
+    h = fr.shape[0] // 2
+    return fr[:h], fr[h:]
+
+SCARED._read_frame = _scared_read_frame
+
+# %% ../nbs/94_formats.ipynb #c7b303a9
+def _scared_load(self: SCARED, it) -> dict:
+    "Sample `it` (a keyframe or a video frame): the rectified pair and, labelled, its disparity."
+    if 'video' in it: L, R = self._read_frame(it); src = f"{it['video']} frame {it['frame']}"
+    else:
+        L, R = _decode(it['left'], 'left image'), _decode(it['right'], 'right image')
+        src = f"{it['left']} / {it['right']}"
+    if L.shape != R.shape:
+        raise DatasetError(f'{src}: left/right size mismatch: {L.shape[1]}x{L.shape[0]} vs '
+                           f'{R.shape[1]}x{R.shape[0]} (W x H)')
+    h, w = L.shape[:2]
+    rect = self._rect(it, (w, h))
+    Lr, Rr = rectify_pair(L, R, rect)
+    kw = dict(f=rect['f'], baseline=rect['baseline'], doffs=rect['doffs'], Q=rect['Q'], source=src)
+    if not self.labelled:
+        return make_sample(it['name'], image_to_tensor(Lr, src), image_to_tensor(Rr, src), **kw)
+    xyz = read_scared_depth(it['depth'])
+    if xyz.shape[:2] != (h, w):
+        raise DatasetError(f"{it['depth']}: depth map is {xyz.shape[1]}x{xyz.shape[0]} but the "
+                           f"images are {w}x{h}")
+    dl, dr = depth_to_disparity(xyz, rect['R1'], rect['P1'], rect['P2'], (h, w))
+    if self.gt == 'remap': dl = depth_to_disparity_remap(xyz, rect)
+    return make_sample(it['name'], image_to_tensor(Lr, src), image_to_tensor(Rr, src), dl,
+                       disp_right=dr if self.right_gt else None, **kw)
+
+SCARED.load = _scared_load
+
+# %% ../nbs/94_formats.ipynb #6a0d03a8
 def _plane_tex(X, Y, phases):
     "An analytic colour texture on the plane, float [.., 3] in [0, 1]."
     t = sum(np.sin(fx * X + fy * Y + p) for fx, fy, p in phases) / len(phases)
     return np.clip(np.stack([0.55 + 0.35 * t, 0.3 + 0.2 * t, 0.28 + 0.18 * t], -1), 0, 1)
 
+# %% ../nbs/94_formats.ipynb #566e8e63
 def _render_plane(K, D, Rw, tw, n, Z0, size, phases):
-    "Ray-trace the plane n.X = Z0 (left frame) into a camera X_c = Rw X + tw: (RGB float [H, W, 3], XYZ left frame)."
+    ("Ray-trace the plane n.X = Z0 (left frame) into a camera X_c = Rw X + tw: (RGB float "
+     "[H, W, 3], XYZ left frame).")
     w, h = size
-    uv = np.stack(np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)), -1).reshape(-1, 1, 2)
-    r = np.c_[cv2.undistortPoints(uv, K, D).reshape(-1, 2), np.ones(h * w)]      # [N, 3] rays in the camera frame
-    rl, ol = r @ Rw, -Rw.T @ tw.ravel()                                           # rays / origin in the left frame
+    uv = np.stack(np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)),
+                  -1).reshape(-1, 1, 2)
+    r = np.c_[cv2.undistortPoints(uv, K, D).reshape(-1, 2), np.ones(h * w)]  # [N, 3] camera rays
+    rl, ol = r @ Rw, -Rw.T @ tw.ravel()                       # rays / origin in the left frame
     t = (Z0 - n @ ol) / (rl @ n)
-    X = ol + t[:, None] * rl                                                      # [N, 3] left frame, mm
+    X = ol + t[:, None] * rl                                  # [N, 3] left frame, mm
     return _plane_tex(X[:, 0], X[:, 1], phases).reshape(h, w, 3), X.reshape(h, w, 3)
 
-def example_scared(root, subjects=(1,), keyframes=2, height: int = 96, width: int = 128, f: float = 100.0, baseline: float = 5.0,
-                   Z0: float = 50.0, tilt=(0.15, 0.05), distortion: float = 0.0, rotation: float = 0.0, video_frames: int = 0, seed: int = 0) -> dict:
-    "Write a tiny SCARED tree (real file names and formats) of a textured plane; returns the scene parameters."
+# %% ../nbs/94_formats.ipynb #be978567
+def _bgr8(a):
+    "RGB float in [0, 1] -> BGR uint8."
+    return (np.clip(a, 0, 1) * 255 + 0.5).astype(np.uint8)[..., ::-1]
+
+# %% ../nbs/94_formats.ipynb #4b8f3883
+def _write_scared_video(path: Path, li, ri, n: int):
+    "An mp4v video of `n` frames: the pair stacked, left on top, brighter from frame to frame."
+    h, w = li.shape[:2]
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*'mp4v'), 10, (w, 2 * h))
+    if not vw.isOpened(): raise DatasetError(f"{path}: OpenCV cannot write mp4v video here")
+    for j in range(n):
+        g = 0.6 + 0.4 * j / max(n - 1, 1)                     # brightness ramp identifies the frame
+        vw.write(np.vstack([_bgr8(li * g), _bgr8(ri * g)]))
+    vw.release()
+
+# %% ../nbs/94_formats.ipynb #35e95ebf
+def _write_scared_keyframe(kf: Path, k: int, li, ri, xyz, calib: dict, video_frames: int):
+    "Keyframe folder `kf` (number `k`) in SCARED's formats: the pair, depth, calibration, video."
+    (kf/'data').mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(kf/'Left_Image.png'), _bgr8(li))
+    cv2.imwrite(str(kf/'Right_Image.png'), _bgr8(ri))
+    write_scared_depth(kf/'left_depth_map.tiff', xyz)
+    write_filestorage(kf/SCARED_CALIB_NAMES[(k - 1) % 2], calib)
+    if video_frames: _write_scared_video(kf/'data'/'rgb.mp4', li, ri, video_frames)
+
+# %% ../nbs/94_formats.ipynb #ea8b4932
+def example_scared(root, subjects=(1,), keyframes=2, height: int = 96, width: int = 128,
+                   f: float = 100.0, baseline: float = 5.0, Z0: float = 50.0, tilt=(0.15, 0.05),
+                   distortion: float = 0.0, rotation: float = 0.0, video_frames: int = 0,
+                   seed: int = 0) -> dict:
+    ("Write a tiny SCARED tree (real file names and formats) of a textured plane; returns the "
+     "scene parameters.")
     rng = np.random.default_rng(seed)
     K1 = np.array([[f, 0, width / 2 - 0.5], [0, f, height / 2 - 0.5], [0, 0, 1]])
     K2 = K1 + np.array([[0.5, 0, 1.0], [0, 0.5, -0.5], [0, 0, 0]]) * (rotation != 0)
-    D1 = np.array([[-distortion, 0.3 * distortion, 0, 0, 0]]); D2 = np.array([[-0.8 * distortion, 0.2 * distortion, 0, 0, 0]])
+    D1 = np.array([[-distortion, 0.3 * distortion, 0, 0, 0]])
+    D2 = np.array([[-0.8 * distortion, 0.2 * distortion, 0, 0, 0]])
     R = cv2.Rodrigues(np.array([0.3, 1.0, 0.5]) * rotation)[0]
     T = np.array([[-baseline], [0.02 * baseline * (rotation != 0)], [0.0]])
     n = np.array([-tilt[0], -tilt[1], 1.0])
     phases = [(*rng.uniform(-0.9, 0.9, 2), rng.uniform(0, 6.3)) for _ in range(6)]
     li, xyz = _render_plane(K1, D1, np.eye(3), np.zeros(3), n, Z0, (width, height), phases)
     ri, _ = _render_plane(K2, D2, R, T, n, Z0, (width, height), phases)
-    u8 = lambda a: (np.clip(a, 0, 1) * 255 + 0.5).astype(np.uint8)[..., ::-1]   # RGB float -> BGR uint8
     xyz = xyz.astype(np.float32)
-    xyz[: height // 8, : width // 8] = np.nan                                     # unknown (keyframe style)
-    xyz[-height // 8:, -width // 8:, 2] = 0                                       # unknown (interpolated style)
+    xyz[: height // 8, : width // 8] = np.nan                 # unknown (keyframe style)
+    xyz[-height // 8:, -width // 8:, 2] = 0                   # unknown (interpolated style)
+    calib = {'M1': K1, 'D1': D1, 'M2': K2, 'D2': D2, 'R': R, 'T': T}
     root = Path(root)
     for s in subjects:
         for k in range(1, keyframes + 1):
-            kf = root/f'dataset_{s}'/f'keyframe_{k}'; (kf/'data').mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(kf/'Left_Image.png'), u8(li)); cv2.imwrite(str(kf/'Right_Image.png'), u8(ri))
-            write_scared_depth(kf/'left_depth_map.tiff', xyz)
-            write_filestorage(kf/SCARED_CALIB_NAMES[(k - 1) % 2], {'M1': K1, 'D1': D1, 'M2': K2, 'D2': D2, 'R': R, 'T': T})
-            if video_frames:
-                vw = cv2.VideoWriter(str(kf/'data'/'rgb.mp4'), cv2.VideoWriter_fourcc(*'mp4v'), 10, (width, 2 * height))
-                if not vw.isOpened(): raise DatasetError(f"{kf/'data'/'rgb.mp4'}: OpenCV cannot write mp4v video here")
-                for j in range(video_frames):
-                    g = 0.6 + 0.4 * j / max(video_frames - 1, 1)                    # brightness ramp identifies the frame
-                    vw.write(np.vstack([u8(li * g), u8(ri * g)]))
-                vw.release()
-    return {'K1': K1, 'D1': D1, 'K2': K2, 'D2': D2, 'R': R, 'T': T, 'normal': n, 'Z0': Z0, 'size': (width, height)}
+            _write_scared_keyframe(root/f'dataset_{s}'/f'keyframe_{k}', k, li, ri, xyz, calib,
+                                   video_frames)
+    return {'K1': K1, 'D1': D1, 'K2': K2, 'D2': D2, 'R': R, 'T': T, 'normal': n, 'Z0': Z0,
+            'size': (width, height)}
 
 # %% ../nbs/94_formats.ipynb #b1163890
 def warp_by_disp(right: np.ndarray, disp: np.ndarray) -> np.ndarray:
     "Sample `right` [H, W, C] at (x - disp, y): a rectified right view brought onto the left view."
     h, w = disp.shape
     y, x = np.mgrid[:h, :w].astype(np.float32)
-    return cv2.remap(right, x - disp.astype(np.float32), y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return cv2.remap(right, x - disp.astype(np.float32), y, cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT)
 
 # %% ../nbs/94_formats.ipynb #94147116
-SERVCT_COLOURS = {'blue': (255, 0, 0), 'yellow': (0, 255, 255), 'red': (0, 0, 255), 'green': (0, 255, 0)}   # BGR
+SERVCT_COLOURS = {'blue': (255, 0, 0), 'yellow': (0, 255, 255), 'red': (0, 0, 255),
+                  'green': (0, 255, 0)}   # BGR
 
 def servct_masks(occ_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    "SERV-CT occlusion image (BGR uint8) -> (All mask: not blue, Noc mask: not blue/yellow/red/green)."
-    is_ = {k: (occ_bgr[..., :3] == np.array(c, np.uint8)).all(-1) for k, c in SERVCT_COLOURS.items()}
+    ("SERV-CT occlusion image (BGR uint8) -> (All mask: not blue, Noc mask: not "
+     "blue/yellow/red/green).")
+    is_ = {k: (occ_bgr[..., :3] == np.array(c, np.uint8)).all(-1)
+           for k, c in SERVCT_COLOURS.items()}
     all_ = ~is_['blue']
     return all_, all_ & ~is_['yellow'] & ~is_['red'] & ~is_['green']
 
+# %% ../nbs/94_formats.ipynb #a4ab3a86
+def _servct_items(root: Path, experiments, reference: str, labelled: bool) -> list:
+    "One item per pair of `experiments`: its images, calibration and (labelled) reference files."
+    items = []
+    for e in experiments:
+        ex = _dir(root/f'Experiment_{e}', 'SERV-CT experiment folder')
+        ref = next((ex/n for n in (f'Ground_truth_{reference}', f'Reference_{reference}')
+                    if (ex/n).is_dir()), None)
+        if labelled and ref is None:
+            if reference != 'CT': continue            # only Experiment_2 has the RGB reference
+            raise DatasetError(f'{ex}: no Ground_truth_{reference} or Reference_{reference} folder')
+        for lp in sorted(_dir(ex/'Left_rectified', 'Left_rectified folder').glob('*.png')):
+            i = lp.stem
+            it = {'name': f'Experiment_{e}/{i}', 'left': lp,
+                  'right': _file(ex/'Right_rectified'/lp.name, 'right image'),
+                  'calib': _file(ex/'Rectified_calibration'/f'{i}.json', 'SERV-CT calibration')}
+            if labelled:
+                it['disp'] = _file(ref/'Disparity'/lp.name, 'SERV-CT disparity PNG')
+                it['occ'] = _file(ref/'OcclusionL'/lp.name, 'SERV-CT occlusion image')
+                it['depthR'], it['occR'] = ref/'DepthR'/lp.name, ref/'OcclusionR'/lp.name
+            items.append(it)
+    return items
+
+# %% ../nbs/94_formats.ipynb #fa0be4c4
 class SERVCT(StereoDataset):
     "SERV-CT rectified pairs with CT (or RGB) reference disparity, All/Noc masks and calibration."
-    def __init__(self, root, split: str = 'test', labelled: bool = True, experiments=(1, 2), pairs=None, fold=None,
-                 reference: str = 'CT', right_gt: bool = True):
+    def __init__(self, root, split: str = 'test', labelled: bool = True, experiments=(1, 2),
+                 pairs=None, fold=None, reference: str = 'CT', right_gt: bool = True):
         root = _dir(root, 'SERV-CT root folder')
-        if split not in ('train', 'val', 'test', 'all'): raise DatasetError(f"servct: unknown split {split!r} (train, val, test, all)")
+        if split not in ('train', 'val', 'test', 'all'):
+            raise DatasetError(f"servct: unknown split {split!r} (train, val, test, all)")
         self.right_gt = right_gt
-        items = []
-        for e in experiments:
-            ex = _dir(root/f'Experiment_{e}', 'SERV-CT experiment folder')
-            ref = next((ex/n for n in (f'Ground_truth_{reference}', f'Reference_{reference}') if (ex/n).is_dir()), None)
-            if labelled and ref is None:
-                if reference != 'CT': continue                                     # only Experiment_2 has the RGB reference
-                raise DatasetError(f'{ex}: no Ground_truth_{reference} or Reference_{reference} folder')
-            for lp in sorted(_dir(ex/'Left_rectified', 'Left_rectified folder').glob('*.png')):
-                i = lp.stem
-                it = {'name': f'Experiment_{e}/{i}', 'left': lp, 'right': _file(ex/'Right_rectified'/lp.name, 'right image'),
-                      'calib': _file(ex/'Rectified_calibration'/f'{i}.json', 'SERV-CT calibration')}
-                if labelled:
-                    it['disp'] = _file(ref/'Disparity'/lp.name, 'SERV-CT disparity PNG')
-                    it['occ'] = _file(ref/'OcclusionL'/lp.name, 'SERV-CT occlusion image')
-                    it['depthR'], it['occR'] = ref/'DepthR'/lp.name, ref/'OcclusionR'/lp.name
-                items.append(it)
+        items = _servct_items(root, experiments, reference, labelled)
         if pairs is not None:
             keep = {f'{int(p):03d}' if str(p).isdigit() else str(p) for p in pairs}
             items = [it for it in items if it['left'].stem in keep]
         if fold is not None:
-            if not 0 <= int(fold) < len(items): raise DatasetError(f'servct: fold must be 0..{len(items) - 1}, got {fold}')
-            items = [it for j, it in enumerate(items) if (j == int(fold)) == (split != 'train')]   # leave-one-out
+            if not 0 <= int(fold) < len(items):
+                raise DatasetError(f'servct: fold must be 0..{len(items) - 1}, got {fold}')
+            items = [it for j, it in enumerate(items)
+                     if (j == int(fold)) == (split != 'train')]             # leave-one-out
         super().__init__(items, labelled, root)
 
-    def load(self, it) -> dict:
-        c = read_filestorage(it['calib'], required=['P1', 'P2'])
-        P1, P2 = np.asarray(c['P1']).reshape(3, 4), np.asarray(c['P2']).reshape(3, 4)
-        f, B, doffs = P1[0, 0], abs(P2[0, 3] / P2[0, 0]), P2[0, 2] - P1[0, 2]
-        Q = np.asarray(c['Q']).reshape(4, 4) if 'Q' in c else q_matrix(f, P1[0, 2], P1[1, 2], B, doffs)
-        src = f"{it['left']} / {it['right']}"
-        L, R = read_image(it['left']), read_image(it['right'])
-        kw = dict(f=f, baseline=B, doffs=doffs, Q=Q, source=src)
-        if not self.labelled: return make_sample(it['name'], L, R, **kw)
-        occ = _decode(it['occ'], 'SERV-CT occlusion image')
-        if occ.ndim != 3 or occ.shape[2] < 3: raise DatasetError(f"{it['occ']}: expected a colour (BGR) occlusion image, got shape {occ.shape}")
-        all_, noc = servct_masks(occ)
-        d = read_png16(it['disp'], 256.0, 'SERV-CT disparity PNG')
-        if all_.shape != d.shape: raise DatasetError(f"{it['occ']}: size {all_.shape[1]}x{all_.shape[0]} differs from the disparity {d.shape[1]}x{d.shape[0]}")
-        dr = vr = None
-        if self.right_gt and it['depthR'].is_file() and it['occR'].is_file():
-            z = read_png16(it['depthR'], 256.0, 'SERV-CT depth PNG')
-            with np.errstate(divide='ignore', invalid='ignore'): dr = np.where(z > 0, f * B / z - doffs, np.nan)
-            vr = servct_masks(_decode(it['occR'], 'SERV-CT occlusion image'))[0]
-        return make_sample(it['name'], L, R, d, all_, noc, dr, vr, **kw)
+# %% ../nbs/94_formats.ipynb #b761056e
+def _servct_load(self: SERVCT, it) -> dict:
+    "Sample `it`: the rectified pair, its calibration and (labelled) the reference disparity."
+    c = read_filestorage(it['calib'], required=['P1', 'P2'])
+    P1, P2 = np.asarray(c['P1']).reshape(3, 4), np.asarray(c['P2']).reshape(3, 4)
+    f, B, doffs = P1[0, 0], abs(P2[0, 3] / P2[0, 0]), P2[0, 2] - P1[0, 2]
+    Q = np.asarray(c['Q']).reshape(4, 4) if 'Q' in c else q_matrix(f, P1[0, 2], P1[1, 2], B, doffs)
+    src = f"{it['left']} / {it['right']}"
+    L, R = read_image(it['left']), read_image(it['right'])
+    kw = dict(f=f, baseline=B, doffs=doffs, Q=Q, source=src)
+    if not self.labelled: return make_sample(it['name'], L, R, **kw)
+    occ = _decode(it['occ'], 'SERV-CT occlusion image')
+    if occ.ndim != 3 or occ.shape[2] < 3:
+        raise DatasetError(f"{it['occ']}: expected a colour (BGR) occlusion image, got shape "
+                           f"{occ.shape}")
+    all_, noc = servct_masks(occ)
+    d = read_png16(it['disp'], 256.0, 'SERV-CT disparity PNG')
+    if all_.shape != d.shape:
+        raise DatasetError(f"{it['occ']}: size {all_.shape[1]}x{all_.shape[0]} differs from the "
+                           f"disparity {d.shape[1]}x{d.shape[0]}")
+    dr = vr = None
+    if self.right_gt and it['depthR'].is_file() and it['occR'].is_file():
+        z = read_png16(it['depthR'], 256.0, 'SERV-CT depth PNG')
+        with np.errstate(divide='ignore', invalid='ignore'):
+            dr = np.where(z > 0, f * B / z - doffs, np.nan)
+        vr = servct_masks(_decode(it['occR'], 'SERV-CT occlusion image'))[0]
+    return make_sample(it['name'], L, R, d, all_, noc, dr, vr, **kw)
 
-# %% ../nbs/94_formats.ipynb #a4ab3a86
-def example_servct(root, pairs_per_experiment: int = 2, height: int = 48, width: int = 64, f: float = 80.0, baseline: float = 5.5,
-                   doffs: float = 1.5, gt_folder: str = 'Reference_CT', seed: int = 0) -> dict:
-    "Write a tiny SERV-CT tree (real names, uint16 x256 PNGs, BGR occlusion colours, JSON calibration); returns the truth."
+SERVCT.load = _servct_load
+
+# %% ../nbs/94_formats.ipynb #dfd262f9
+def _servct_occlusion(height: int, width: int) -> np.ndarray:
+    "An OcclusionL image (BGR uint8) with a region of each of the four colours."
+    occ = np.zeros((height, width, 3), np.uint8)
+    occ[:, :3] = SERVCT_COLOURS['yellow']                                # outside the right image
+    occ[: height // 6] = SERVCT_COLOURS['blue']                          # no reference surface
+    occ[height // 2: height // 2 + 4, width // 2: width // 2 + 5] = SERVCT_COLOURS['red']
+    occ[-5:, 10:14] = SERVCT_COLOURS['green']
+    return occ
+
+# %% ../nbs/94_formats.ipynb #9178d72c
+def example_servct(root, pairs_per_experiment: int = 2, height: int = 48, width: int = 64,
+                   f: float = 80.0, baseline: float = 5.5, doffs: float = 1.5,
+                   gt_folder: str = 'Reference_CT', seed: int = 0) -> dict:
+    ("Write a tiny SERV-CT tree (real names, uint16 x256 PNGs, BGR occlusion colours, JSON "
+     "calibration); returns the truth.")
     root, truth = Path(root), {}
     for e in (1, 2):
         ex = root/f'Experiment_{e}'
         for j in range(pairs_per_experiment):
             i = f'{(e - 1) * 8 + j + 1:03d}'
             l8, r8, dl, dr = example_scene(height, width, seed + (e - 1) * 8 + j, 4, 12)
-            _imwrite(ex/'Left_rectified'/f'{i}.png', l8[..., ::-1]); _imwrite(ex/'Right_rectified'/f'{i}.png', r8[..., ::-1])
+            _imwrite(ex/'Left_rectified'/f'{i}.png', l8[..., ::-1])
+            _imwrite(ex/'Right_rectified'/f'{i}.png', r8[..., ::-1])
             P1 = np.array([[f, 0, width / 2, 0], [0, f, height / 2, 0], [0, 0, 1, 0]])
             P2 = P1.copy(); P2[0, 2] += doffs; P2[0, 3] = -f * baseline
-            write_filestorage(ex/'Rectified_calibration'/f'{i}.json', {'P1': P1, 'P2': P2, 'Q': q_matrix(f, width / 2, height / 2, baseline, doffs)})
+            write_filestorage(ex/'Rectified_calibration'/f'{i}.json',
+                              {'P1': P1, 'P2': P2,
+                               'Q': q_matrix(f, width / 2, height / 2, baseline, doffs)})
             g = ex/gt_folder
-            occ = np.zeros((height, width, 3), np.uint8)
-            occ[:, :3] = SERVCT_COLOURS['yellow']                                # outside the right image
-            occ[: height // 6] = SERVCT_COLOURS['blue']                          # no reference surface
-            occ[height // 2: height // 2 + 4, width // 2: width // 2 + 5] = SERVCT_COLOURS['red']
-            occ[-5:, 10:14] = SERVCT_COLOURS['green']
+            occ = _servct_occlusion(height, width)
             dl_w = np.where((occ == SERVCT_COLOURS['blue']).all(-1), 0, dl)
             write_png16(g/'Disparity'/f'{i}.png', dl_w)
             write_png16(g/'DepthL'/f'{i}.png', np.where(dl_w > 0, f * baseline / (dl + doffs), 0))
             write_png16(g/'DepthR'/f'{i}.png', f * baseline / (dr + doffs))
-            _imwrite(g/'OcclusionL'/f'{i}.png', occ); _imwrite(g/'OcclusionR'/f'{i}.png', np.zeros_like(occ))
+            _imwrite(g/'OcclusionL'/f'{i}.png', occ)
+            _imwrite(g/'OcclusionR'/f'{i}.png', np.zeros_like(occ))
             truth[f'Experiment_{e}/{i}'] = {'disp': dl, 'disp_right': dr, 'occ': occ}
     return truth
 
 # %% ../nbs/94_formats.ipynb #40f4e4a6
 class KITTI2012(StereoDataset):
-    "KITTI 2012 stereo: frame-10 pairs with disp_occ (valid) / disp_noc (valid_noc) GT, or unlabelled frames."
-    def __init__(self, root, split: str = 'train', labelled: bool = True, ids=None, color: bool = True, frames=None):
+    ("KITTI 2012 stereo: frame-10 pairs with disp_occ (valid) / disp_noc (valid_noc) GT, or "
+     "unlabelled frames.")
+    def __init__(self, root, split: str = 'train', labelled: bool = True, ids=None,
+                 color: bool = True, frames=None):
         root = _dir(root, 'KITTI 2012 root folder')
         sub = {'train': 'training', 'test': 'testing'}.get(split)
         if sub is None: raise DatasetError(f"kitti2012: unknown split {split!r} (train, test)")
-        if labelled and sub == 'testing': raise DatasetError(f'{root/sub}: KITTI testing has no ground truth (use labelled=False)')
+        if labelled and sub == 'testing':
+            raise DatasetError(f'{root/sub}: KITTI testing has no ground truth (use '
+                               'labelled=False)')
         base = _dir(root/sub, f'KITTI {sub} folder')
-        names = ('colored_0', 'colored_1') if color and (base/'colored_0').is_dir() else ('image_0', 'image_1')
+        names = (('colored_0', 'colored_1') if color and (base/'colored_0').is_dir()
+                 else ('image_0', 'image_1'))
         self.cams = ('P2', 'P3') if names[0] == 'colored_0' else ('P0', 'P1')
-        ld, rd = _dir(base/names[0], f'KITTI {names[0]} folder'), _dir(base/names[1], f'KITTI {names[1]} folder')
+        ld, rd = (_dir(base/names[0], f'KITTI {names[0]} folder'),
+                  _dir(base/names[1], f'KITTI {names[1]} folder'))
         frames = ('10',) if labelled else tuple(frames or ('10', '11'))
-        keep = None if ids is None else {f'{int(i):06d}' if str(i).isdigit() else str(i) for i in ids}
+        keep = (None if ids is None
+                else {f'{int(i):06d}' if str(i).isdigit() else str(i) for i in ids})
         items = []
         for lp in sorted(ld.glob('*_*.png')):
             i, fr = lp.stem.rsplit('_', 1)
             if fr not in frames or (keep is not None and i not in keep): continue
-            it = {'name': f'{sub}/{lp.stem}', 'left': lp, 'right': _file(rd/lp.name, 'KITTI right image'), 'calib': _file(base/'calib'/f'{i}.txt', 'KITTI calibration')}
-            if labelled: it['occ'], it['noc'] = _file(base/'disp_occ'/lp.name, 'KITTI disp_occ PNG'), _file(base/'disp_noc'/lp.name, 'KITTI disp_noc PNG')
+            it = {'name': f'{sub}/{lp.stem}', 'left': lp,
+                  'right': _file(rd/lp.name, 'KITTI right image'),
+                  'calib': _file(base/'calib'/f'{i}.txt', 'KITTI calibration')}
+            if labelled:
+                it['occ'], it['noc'] = (_file(base/'disp_occ'/lp.name, 'KITTI disp_occ PNG'),
+                                        _file(base/'disp_noc'/lp.name, 'KITTI disp_noc PNG'))
             items.append(it)
         super().__init__(items, labelled, root)
 
-    def load(self, it) -> dict:
-        c = read_kitti_calib(it['calib'], required=self.cams)
-        Pl, Pr = c[self.cams[0]], c[self.cams[1]]
-        f = Pl[0, 0]; B = abs(Pl[0, 3] - Pr[0, 3]) / f * 1000.0                 # m -> mm
-        doffs = Pr[0, 2] - Pl[0, 2]
-        kw = dict(f=f, baseline=B, doffs=doffs, Q=q_matrix(f, Pl[0, 2], Pl[1, 2], B, doffs), source=f"{it['left']} / {it['right']}")
-        L, R = read_image(it['left']), read_image(it['right'])
-        if not self.labelled: return make_sample(it['name'], L, R, **kw)
-        d, v = read_kitti_disp(it['occ'])
-        _, vn = read_kitti_disp(it['noc'])
-        if vn.shape != d.shape: raise DatasetError(f"{it['noc']}: size differs from {it['occ']}")
-        return make_sample(it['name'], L, R, d, v, vn, **kw)
-
 # %% ../nbs/94_formats.ipynb #9f324fe0
+def _kitti_load(self: KITTI2012, it) -> dict:
+    "Sample `it`: the pair, its calibration and (labelled) disp_occ / disp_noc."
+    c = read_kitti_calib(it['calib'], required=self.cams)
+    Pl, Pr = c[self.cams[0]], c[self.cams[1]]
+    f = Pl[0, 0]; B = abs(Pl[0, 3] - Pr[0, 3]) / f * 1000.0                 # m -> mm
+    doffs = Pr[0, 2] - Pl[0, 2]
+    kw = dict(f=f, baseline=B, doffs=doffs, Q=q_matrix(f, Pl[0, 2], Pl[1, 2], B, doffs),
+              source=f"{it['left']} / {it['right']}")
+    L, R = read_image(it['left']), read_image(it['right'])
+    if not self.labelled: return make_sample(it['name'], L, R, **kw)
+    d, v = read_kitti_disp(it['occ'])
+    _, vn = read_kitti_disp(it['noc'])
+    if vn.shape != d.shape: raise DatasetError(f"{it['noc']}: size differs from {it['occ']}")
+    return make_sample(it['name'], L, R, d, v, vn, **kw)
+
+KITTI2012.load = _kitti_load
+
+# %% ../nbs/94_formats.ipynb #d2a1c278
 def _kitti_calib_text(f, cx, cy, baseline_m):
-    "A KITTI 2012 calib file: P0..P3 (cameras 0/1 grey, 2/3 colour; small offsets as in the real rig)."
+    ("A KITTI 2012 calib file: P0..P3 (cameras 0/1 grey, 2/3 colour; small offsets as in the real "
+     "rig).")
     P = lambda tx: [f, 0, cx, -f * tx, 0, f, cy, 0, 0, 0, 1, 0]
     mats = {'P0': P(0), 'P1': P(baseline_m), 'P2': P(-0.06), 'P3': P(baseline_m - 0.06)}
-    return ''.join(f"{k}: {' '.join(f'{x:.12e}' for x in v)}\n" for k, v in mats.items()) + f"Tr: {' '.join(['0'] * 12)}\n"
+    return (''.join(f"{k}: {' '.join(f'{x:.12e}' for x in v)}\n" for k, v in mats.items())
+            + f"Tr: {' '.join(['0'] * 12)}\n")
 
-def example_kitti2012(root, n: int = 2, height: int = 40, width: int = 96, f: float = 70.0, baseline_m: float = 0.54, seed: int = 0) -> dict:
-    "Write a tiny KITTI 2012 tree (colored_0/1, image_0/1, _10/_11 frames, disp_occ/disp_noc, calib); returns the truth."
+# %% ../nbs/94_formats.ipynb #b7dd9794
+def example_kitti2012(root, n: int = 2, height: int = 40, width: int = 96, f: float = 70.0,
+                      baseline_m: float = 0.54, seed: int = 0) -> dict:
+    ("Write a tiny KITTI 2012 tree (colored_0/1, image_0/1, _10/_11 frames, disp_occ/disp_noc, "
+     "calib); returns the truth.")
     root, truth = Path(root), {}
     for sub, m in (('training', n), ('testing', 1)):
         b = root/sub
         for i in range(m):
             for fr in ('10', '11'):
                 l8, r8, dl, _ = example_scene(height, width, seed + 10 * i + int(fr), 2, 20)
-                for d_, im in (('colored_0', l8[..., ::-1]), ('colored_1', r8[..., ::-1]), ('image_0', l8.mean(2).astype(np.uint8)), ('image_1', r8.mean(2).astype(np.uint8))):
-                    (b/d_).mkdir(parents=True, exist_ok=True); cv2.imwrite(str(b/d_/f'{i:06d}_{fr}.png'), im)
+                for d_, im in (('colored_0', l8[..., ::-1]), ('colored_1', r8[..., ::-1]),
+                               ('image_0', l8.mean(2).astype(np.uint8)),
+                               ('image_1', r8.mean(2).astype(np.uint8))):
+                    (b/d_).mkdir(parents=True, exist_ok=True)
+                    cv2.imwrite(str(b/d_/f'{i:06d}_{fr}.png'), im)
                 if sub == 'training' and fr == '10':
-                    sparse = np.random.default_rng(seed + i).random((height, width)) < 0.7        # laser GT is sparse
-                    noc = sparse.copy(); noc[:, :8] = False                                  # a band of "occluded" pixels
+                    sparse = (np.random.default_rng(seed + i).random((height, width))
+                              < 0.7)                                # laser GT is sparse
+                    noc = sparse.copy(); noc[:, :8] = False         # a band of "occluded" pixels
                     write_kitti_disp(b/'disp_occ'/f'{i:06d}_10.png', dl, sparse)
                     write_kitti_disp(b/'disp_noc'/f'{i:06d}_10.png', dl, noc)
                     truth[f'{sub}/{i:06d}_10'] = {'disp': dl, 'valid': sparse, 'valid_noc': noc}
             (b/'calib').mkdir(parents=True, exist_ok=True)
-            (b/'calib'/f'{i:06d}.txt').write_text(_kitti_calib_text(f, width / 2, height / 2, baseline_m))
+            (b/'calib'/f'{i:06d}.txt').write_text(_kitti_calib_text(f, width / 2, height / 2,
+                                                                    baseline_m))
     return truth
 
-# %% ../nbs/94_formats.ipynb #b7dd9794
-def _middlebury_sample(name, im0, im1, calib, disp0=None, mask=None, disp1=None, labelled=True) -> dict:
+# %% ../nbs/94_formats.ipynb #f2b7954c
+def _middlebury_sample(name, im0, im1, calib, disp0=None, mask=None, disp1=None,
+                       labelled=True) -> dict:
     "A Middlebury-convention sample (ETH3D, Middlebury): PFM with inf = unknown, calib.txt."
     c = read_calib_txt(calib, required=('cam0', 'baseline'))
     K = np.asarray(c['cam0'])
-    if K.shape != (3, 3): raise DatasetError(f'{calib}: cam0 must be a 3x3 matrix, got shape {K.shape}')
+    if K.shape != (3, 3):
+        raise DatasetError(f'{calib}: cam0 must be a 3x3 matrix, got shape {K.shape}')
     f, B, doffs = K[0, 0], float(c['baseline']), float(c.get('doffs', 0.0))
-    kw = dict(f=f, baseline=B, doffs=doffs, Q=q_matrix(f, K[0, 2], K[1, 2], B, doffs), source=f'{im0} / {im1}')
+    kw = dict(f=f, baseline=B, doffs=doffs, Q=q_matrix(f, K[0, 2], K[1, 2], B, doffs),
+              source=f'{im0} / {im1}')
     L, R = read_image(im0), read_image(im1)
     if not labelled: return make_sample(name, L, R, **kw)
     d = read_pfm(disp0)
@@ -714,42 +960,55 @@ def _middlebury_sample(name, im0, im1, calib, disp0=None, mask=None, disp1=None,
         dr = read_pfm(disp1); dr = dr[..., 0] if dr.ndim == 3 else dr
     return make_sample(name, L, R, d, None, noc, dr, **kw)
 
+# %% ../nbs/94_formats.ipynb #4ff75725
 class ETH3D(StereoDataset):
-    "ETH3D two-view: grey pairs (as 3 channels), disp0GT.pfm (inf = unknown), mask0nocc == 255 -> valid_noc."
+    ("ETH3D two-view: grey pairs (as 3 channels), disp0GT.pfm (inf = unknown), mask0nocc == 255 -> "
+     "valid_noc.")
     def __init__(self, root, split: str = 'train', labelled: bool = True, scenes=None):
         root = _dir(root, 'ETH3D root folder')
         sub = {'train': 'two_view_training', 'test': 'two_view_test'}.get(split)
         if sub is None: raise DatasetError(f"eth3d: unknown split {split!r} (train, test)")
-        if labelled and split == 'test': raise DatasetError(f'{root/sub}: ETH3D two_view_test has no ground truth (use labelled=False)')
+        if labelled and split == 'test':
+            raise DatasetError(f'{root/sub}: ETH3D two_view_test has no ground truth (use '
+                               'labelled=False)')
         base = _dir(root/sub, f'ETH3D {sub} folder')
         items = []
         for sd in sorted(p for p in base.iterdir() if p.is_dir()):
             if scenes is not None and sd.name not in scenes: continue
-            it = {'name': f'{sub}/{sd.name}', 'im0': _file(sd/'im0.png', 'ETH3D im0.png'), 'im1': _file(sd/'im1.png', 'ETH3D im1.png'),
+            it = {'name': f'{sub}/{sd.name}', 'im0': _file(sd/'im0.png', 'ETH3D im0.png'),
+                  'im1': _file(sd/'im1.png', 'ETH3D im1.png'),
                   'calib': _file(sd/'calib.txt', 'ETH3D calib.txt')}
             if labelled:
                 gd = root/f'{sub}_gt'/sd.name
-                gd = gd if (gd/'disp0GT.pfm').is_file() or not (sd/'disp0GT.pfm').is_file() else sd    # GT unpacked beside the images
-                it['disp0'], it['mask'] = _file(gd/'disp0GT.pfm', 'ETH3D disp0GT.pfm'), _file(gd/'mask0nocc.png', 'ETH3D mask0nocc.png')
+                gd = (gd if (gd/'disp0GT.pfm').is_file() or not (sd/'disp0GT.pfm').is_file()
+                      else sd)                               # GT unpacked beside the images
+                it['disp0'], it['mask'] = (_file(gd/'disp0GT.pfm', 'ETH3D disp0GT.pfm'),
+                                           _file(gd/'mask0nocc.png', 'ETH3D mask0nocc.png'))
             items.append(it)
         super().__init__(items, labelled, root)
 
     def load(self, it) -> dict:
-        return _middlebury_sample(it['name'], it['im0'], it['im1'], it['calib'], it.get('disp0'), it.get('mask'), labelled=self.labelled)
+        return _middlebury_sample(it['name'], it['im0'], it['im1'], it['calib'], it.get('disp0'),
+                                  it.get('mask'), labelled=self.labelled)
 
+# %% ../nbs/94_formats.ipynb #f3123ee6
 class Middlebury(StereoDataset):
-    "Middlebury scenes: im0/im1, disp0.pfm (or disp0GT.pfm; inf = unknown), optional disp1.pfm and mask0nocc.png."
+    ("Middlebury scenes: im0/im1, disp0.pfm (or disp0GT.pfm; inf = unknown), optional disp1.pfm "
+     "and mask0nocc.png.")
     def __init__(self, root, split: str = 'train', labelled: bool = True, scenes=None):
         root = _dir(root, 'Middlebury root folder')
-        if split not in ('train', 'test', 'all'): raise DatasetError(f"middlebury: unknown split {split!r} (train, test, all)")
-        dirs = [root] if (root/'im0.png').is_file() else sorted({p.parent for pat in ('*/im0.png', '*/*/im0.png') for p in root.glob(pat)})
+        if split not in ('train', 'test', 'all'):
+            raise DatasetError(f"middlebury: unknown split {split!r} (train, test, all)")
+        dirs = ([root] if (root/'im0.png').is_file() else
+                sorted({p.parent for pat in ('*/im0.png', '*/*/im0.png') for p in root.glob(pat)}))
         items = []
         for sd in dirs:
             rel = sd.relative_to(root).parts
             is_test = any(p.lower().startswith('test') for p in rel[:-1])
             if (split == 'train' and is_test) or (split == 'test' and not is_test): continue
             if scenes is not None and sd.name not in scenes: continue
-            it = {'name': '/'.join(rel) or sd.name, 'im0': sd/'im0.png', 'im1': _file(sd/'im1.png', 'Middlebury im1.png'),
+            it = {'name': '/'.join(rel) or sd.name, 'im0': sd/'im0.png',
+                  'im1': _file(sd/'im1.png', 'Middlebury im1.png'),
                   'calib': _file(sd/'calib.txt', 'Middlebury calib.txt')}
             if labelled:
                 it['disp0'] = _first(sd, ('disp0.pfm', 'disp0GT.pfm'), 'Middlebury disparity')
@@ -759,45 +1018,59 @@ class Middlebury(StereoDataset):
         super().__init__(items, labelled, root)
 
     def load(self, it) -> dict:
-        return _middlebury_sample(it['name'], it['im0'], it['im1'], it['calib'], it.get('disp0'), it.get('mask'), it.get('disp1'), self.labelled)
+        return _middlebury_sample(it['name'], it['im0'], it['im1'], it['calib'], it.get('disp0'),
+                                  it.get('mask'), it.get('disp1'), self.labelled)
 
-# %% ../nbs/94_formats.ipynb #02d380c6
+# %% ../nbs/94_formats.ipynb #77837cb7
 def _calib_txt(f, cx, cy, baseline, doffs, w, h, full=True):
     "calib.txt text, Middlebury (full) or ETH3D (short) style."
-    s = f'cam0=[{f} 0 {cx}; 0 {f} {cy}; 0 0 1]\ncam1=[{f} 0 {cx + doffs}; 0 {f} {cy}; 0 0 1]\ndoffs={doffs}\nbaseline={baseline}\nwidth={w}\nheight={h}\nndisp=32\n'
+    s = (f'cam0=[{f} 0 {cx}; 0 {f} {cy}; 0 0 1]\ncam1=[{f} 0 {cx + doffs}; 0 {f} {cy}; 0 0 1]\n'
+         f'doffs={doffs}\nbaseline={baseline}\nwidth={w}\nheight={h}\nndisp=32\n')
     return s + ('isint=0\nvmin=2\nvmax=20\ndyavg=0\ndymax=0\n' if full else '')
 
+# %% ../nbs/94_formats.ipynb #7aa338e5
 def _holes(d, rng, frac=0.1):
     "A copy of d with inf at a random fraction of pixels (PFM 'unknown')."
     d = d.copy(); d[rng.random(d.shape) < frac] = np.inf
     return d
 
-def example_eth3d(root, scenes=('delivery_area_1l', 'playground_1s'), height: int = 40, width: int = 56, seed: int = 0) -> dict:
-    "Write a tiny ETH3D two-view tree (grey im0/im1, calib.txt, disp0GT.pfm with inf, mask0nocc.png); returns the truth."
+# %% ../nbs/94_formats.ipynb #7790bb50
+def example_eth3d(root, scenes=('delivery_area_1l', 'playground_1s'), height: int = 40,
+                  width: int = 56, seed: int = 0) -> dict:
+    ("Write a tiny ETH3D two-view tree (grey im0/im1, calib.txt, disp0GT.pfm with inf, "
+     "mask0nocc.png); returns the truth.")
     root, truth, rng = Path(root), {}, np.random.default_rng(seed)
     for j, sc in enumerate(scenes):
         l8, r8, dl, _ = example_scene(height, width, seed + j, 2, 14)
         for sub in ('two_view_training', 'two_view_test'):
             sd = root/sub/sc; sd.mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(sd/'im0.png'), l8.mean(2).astype(np.uint8)); cv2.imwrite(str(sd/'im1.png'), r8.mean(2).astype(np.uint8))
-            (sd/'calib.txt').write_text(_calib_txt(60.0, width / 2, height / 2, 60.1, 0.0, width, height, full=False))
+            cv2.imwrite(str(sd/'im0.png'), l8.mean(2).astype(np.uint8))
+            cv2.imwrite(str(sd/'im1.png'), r8.mean(2).astype(np.uint8))
+            (sd/'calib.txt').write_text(_calib_txt(60.0, width / 2, height / 2, 60.1, 0.0, width,
+                                                   height, full=False))
         gd = root/'two_view_training_gt'/sc; gd.mkdir(parents=True, exist_ok=True)
         dh = _holes(dl, rng)
-        write_pfm(gd/'disp0GT.pfm', dh, little_endian=j % 2 == 0)                 # both byte orders
-        mask = np.where(np.isfinite(dh), 255, 0).astype(np.uint8); mask[:, -6:][np.isfinite(dh[:, -6:])] = 128   # 128 = occluded
+        write_pfm(gd/'disp0GT.pfm', dh, little_endian=j % 2 == 0)           # both byte orders
+        mask = np.where(np.isfinite(dh), 255, 0).astype(np.uint8)
+        mask[:, -6:][np.isfinite(dh[:, -6:])] = 128                         # 128 = occluded
         cv2.imwrite(str(gd/'mask0nocc.png'), mask)
         truth[f'two_view_training/{sc}'] = {'disp': dh, 'mask': mask}
     return truth
 
-def example_middlebury(root, scenes=('trainingQ/Adirondack', 'trainingQ/Motorcycle', 'testQ/Australia'), height: int = 40, width: int = 56,
-                       doffs: float = 3.5, seed: int = 0) -> dict:
-    "Write a tiny Middlebury tree (im0/im1, disp0.pfm and disp1.pfm with inf holes, full calib.txt); returns the truth."
+# %% ../nbs/94_formats.ipynb #1d30519e
+def example_middlebury(root, scenes=('trainingQ/Adirondack', 'trainingQ/Motorcycle',
+                                     'testQ/Australia'),
+                       height: int = 40, width: int = 56, doffs: float = 3.5,
+                       seed: int = 0) -> dict:
+    ("Write a tiny Middlebury tree (im0/im1, disp0.pfm and disp1.pfm with inf holes, full "
+     "calib.txt); returns the truth.")
     root, truth, rng = Path(root), {}, np.random.default_rng(seed)
     for j, sc in enumerate(scenes):
         l8, r8, dl, dr = example_scene(height, width, seed + j, 2, 14)
         sd = root/sc; sd.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(sd/'im0.png'), l8[..., ::-1]); cv2.imwrite(str(sd/'im1.png'), r8[..., ::-1])
-        (sd/'calib.txt').write_text(_calib_txt(90.0, width / 2, height / 2, 176.25, doffs, width, height))
+        (sd/'calib.txt').write_text(_calib_txt(90.0, width / 2, height / 2, 176.25, doffs, width,
+                                               height))
         d0, d1 = _holes(dl, rng), _holes(dr, rng)
         write_pfm(sd/'disp0.pfm', d0, little_endian=j % 2 == 1); write_pfm(sd/'disp1.pfm', d1)
         truth[sc] = {'disp': d0, 'disp_right': d1}
@@ -806,13 +1079,18 @@ def example_middlebury(root, scenes=('trainingQ/Adirondack', 'trainingQ/Motorcyc
 # %% ../nbs/94_formats.ipynb #8642cb64
 class SceneFlow(StereoDataset):
     "SceneFlow (FlyingThings3D, Monkaa, Driving): PNG pairs and left (and right) PFM disparity."
-    def __init__(self, root, split: str = 'train', labelled: bool = True, render: str = 'clean', right_gt: bool = True):
+    def __init__(self, root, split: str = 'train', labelled: bool = True, render: str = 'clean',
+                 right_gt: bool = True):
         root = _dir(root, 'SceneFlow root folder')
-        if split not in ('train', 'test', 'all'): raise DatasetError(f"sceneflow: unknown split {split!r} (train, test, all)")
-        if render not in ('clean', 'final'): raise DatasetError(f"sceneflow: render must be 'clean' or 'final', got {render!r}")
+        if split not in ('train', 'test', 'all'):
+            raise DatasetError(f"sceneflow: unknown split {split!r} (train, test, all)")
+        if render not in ('clean', 'final'):
+            raise DatasetError(f"sceneflow: render must be 'clean' or 'final', got {render!r}")
         fd = f'frames_{render}pass'
-        bases = [b for pat in ('', '*', '*/*') for b in sorted(root.glob(pat) if pat else [root]) if (b/fd).is_dir()]
-        if not bases: raise DatasetError(f'{root}: no {fd} folder (looked in root and two levels below)')
+        bases = [b for pat in ('', '*', '*/*') for b in sorted(root.glob(pat) if pat else [root])
+                 if (b/fd).is_dir()]
+        if not bases:
+            raise DatasetError(f'{root}: no {fd} folder (looked in root and two levels below)')
         self.right_gt = right_gt
         items = []
         for b in bases:
@@ -821,35 +1099,47 @@ class SceneFlow(StereoDataset):
                 is_test = 'TEST' in rel.parts
                 if (split == 'train' and is_test) or (split == 'test' and not is_test): continue
                 parts = list(rel.parts); parts[-2] = 'right'
-                it = {'name': '/'.join([b.relative_to(root).as_posix(), *rel.with_suffix('').parts]).lstrip('./'),
+                it = {'name': '/'.join([b.relative_to(root).as_posix(),
+                                        *rel.with_suffix('').parts]).lstrip('./'),
                       'left': lp, 'right': _file(b/fd/Path(*parts), 'SceneFlow right image')}
                 if labelled:
-                    it['disp'] = _file(b/'disparity'/rel.with_suffix('.pfm'), 'SceneFlow disparity PFM')
+                    it['disp'] = _file(b/'disparity'/rel.with_suffix('.pfm'),
+                                       'SceneFlow disparity PFM')
                     it['disp_r'] = b/'disparity'/Path(*parts).with_suffix('.pfm')
                 items.append(it)
         super().__init__(items, labelled, root)
 
-    def load(self, it) -> dict:
-        L, R = read_image(it['left']), read_image(it['right'])
-        src = f"{it['left']} / {it['right']}"
-        if not self.labelled: return make_sample(it['name'], L, R, source=src)
-        ch0 = lambda a: a[..., 0] if a.ndim == 3 else a
-        d = ch0(read_pfm(it['disp']))
-        dr = ch0(read_pfm(it['disp_r'])) if self.right_gt and it['disp_r'].is_file() else None
-        return make_sample(it['name'], L, R, d, disp_right=dr, source=src)
-
 # %% ../nbs/94_formats.ipynb #cab614e2
+def _sceneflow_load(self: SceneFlow, it) -> dict:
+    "Sample `it`: the pair and (labelled) the left and, where present, the right disparity."
+    L, R = read_image(it['left']), read_image(it['right'])
+    src = f"{it['left']} / {it['right']}"
+    if not self.labelled: return make_sample(it['name'], L, R, source=src)
+    ch0 = lambda a: a[..., 0] if a.ndim == 3 else a
+    d = ch0(read_pfm(it['disp']))
+    dr = ch0(read_pfm(it['disp_r'])) if self.right_gt and it['disp_r'].is_file() else None
+    return make_sample(it['name'], L, R, d, disp_right=dr, source=src)
+
+SceneFlow.load = _sceneflow_load
+
+# %% ../nbs/94_formats.ipynb #830a9038
 def example_sceneflow(root, height: int = 36, width: int = 64, seed: int = 0) -> dict:
-    "Write a tiny SceneFlow tree (FlyingThings3D TRAIN/TEST and Monkaa, clean and final pass, left/right PFM); returns the truth."
+    ("Write a tiny SceneFlow tree (FlyingThings3D TRAIN/TEST and Monkaa, clean and final pass, "
+     "left/right PFM); returns the truth.")
     root, truth = Path(root), {}
-    seqs = ['flyingthings3d/{}/TRAIN/A/0000', 'flyingthings3d/{}/TEST/A/0000', 'monkaa/{}/a_rain_of_stones_x2']
+    seqs = ['flyingthings3d/{}/TRAIN/A/0000', 'flyingthings3d/{}/TEST/A/0000',
+            'monkaa/{}/a_rain_of_stones_x2']
     for j, sq in enumerate(seqs):
         l8, r8, dl, dr = example_scene(height, width, seed + j, 2, 16)
         for p in ('frames_cleanpass', 'frames_finalpass'):
             for side, im in (('left', l8), ('right', r8)):
                 d_ = root/sq.format(p)/side; d_.mkdir(parents=True, exist_ok=True)
-                cv2.imwrite(str(d_/'0006.png'), im[..., ::-1] if p == 'frames_cleanpass' else cv2.GaussianBlur(im[..., ::-1], (3, 3), 0))
+                cv2.imwrite(str(d_/'0006.png'), im[..., ::-1] if p == 'frames_cleanpass'
+                            else cv2.GaussianBlur(im[..., ::-1], (3, 3), 0))
         write_pfm(root/sq.format('disparity')/'left'/'0006.pfm', dl, little_endian=True)
-        write_pfm(root/sq.format('disparity')/'right'/'0006.pfm', np.dstack([dr] * 3), little_endian=False)  # a 3-channel, big-endian one
-        truth[sq.format('frames_cleanpass').split('/frames_cleanpass/')[0] + '/' + sq.split('{}/')[1] + '/left/0006'] = {'disp': dl, 'disp_right': dr}
+        write_pfm(root/sq.format('disparity')/'right'/'0006.pfm', np.dstack([dr] * 3),
+                  little_endian=False)                          # a 3-channel, big-endian one
+        name = (sq.format('frames_cleanpass').split('/frames_cleanpass/')[0] + '/'
+                + sq.split('{}/')[1] + '/left/0006')
+        truth[name] = {'disp': dl, 'disp_right': dr}
     return truth

@@ -193,7 +193,7 @@ def error_legend(ax, edges=ERROR_EDGES, colors=ERROR_COLORS):
     lab = ([f'< {edges[0]:g}'] + [f'{a:g}-{b:g}' for a, b in zip(edges[:-1], edges[1:])]
            + [f'> {edges[-1]:g} px'])
     ax.legend(handles=[Patch(color=c / 255, label=l) for c, l in zip(colors, lab)],
-              loc='lower left', fontsize=6, ncol=len(lab), frameon=False, bbox_to_anchor=(0, y),
+              loc='lower left', fontsize=9, ncol=len(lab), frameon=False, bbox_to_anchor=(0, y),
               handlelength=1)
 
 # %% ../nbs/11_metrics.ipynb #745a678b

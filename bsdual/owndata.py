@@ -55,7 +55,7 @@ _NAME = re.compile(r'[A-Za-z0-9][A-Za-z0-9._-]*')
 class RegistryError(ValueError):
     "A registry folder or model card that is missing, ambiguous or does not match its file."
 
-
+# %% ../nbs/18_owndata.ipynb #7a67844a
 def models_dir(registry=None) -> Path:
     "The registry folder: `registry`, else $BSDUAL_MODELS, else the package's `bsdual/models/`."
     if registry is not None:
@@ -66,7 +66,7 @@ def models_dir(registry=None) -> Path:
 
     return Path(bsdual.__file__).resolve().parent / 'models'
 
-
+# %% ../nbs/18_owndata.ipynb #3a69f0bf
 def sha256_file(path, chunk: int = 1 << 20) -> str:
     "The SHA-256 of a file, as hex."
     h = hashlib.sha256()
@@ -75,7 +75,7 @@ def sha256_file(path, chunk: int = 1 << 20) -> str:
             h.update(b)
     return h.hexdigest()
 
-
+# %% ../nbs/18_owndata.ipynb #93467f2d
 def _read_card(path: Path) -> dict:
     "One model card (JSON), with '_card' = its path."
     try:
@@ -92,7 +92,7 @@ def list_models(registry=None) -> list[dict]:
     d = models_dir(registry)
     return [_read_card(p) for p in sorted(d.glob('*.json'))] if d.is_dir() else []
 
-
+# %% ../nbs/18_owndata.ipynb #7f5ccf5a
 def default_model(registry=None) -> str | None:
     "The default model's name: the card marked default, else the only model; None when empty."
     cards = list_models(registry)
@@ -111,7 +111,7 @@ def default_model(registry=None) -> str | None:
         )
     return cards[0]['name'] if cards else None
 
-
+# %% ../nbs/18_owndata.ipynb #5ae7a954
 def model_card(name: str | None = None, registry=None) -> dict:
     "The card of model `name` (default: the registry's default model)."
     d = models_dir(registry)
@@ -131,7 +131,7 @@ def model_card(name: str | None = None, registry=None) -> dict:
         )
     return cards[name]
 
-
+# %% ../nbs/18_owndata.ipynb #e6375462
 def model_path(name: str | None = None, registry=None, verify: bool = True) -> Path:
     "The checkpoint file of a registered model, its SHA-256 checked against the card."
     c = model_card(name, registry)
@@ -145,7 +145,7 @@ def model_path(name: str | None = None, registry=None, verify: bool = True) -> P
         )
     return p
 
-# %% ../nbs/18_owndata.ipynb #7a67844a
+# %% ../nbs/18_owndata.ipynb #15469952
 def describe_hardware() -> str:
     "This machine: CPU model, logical CPUs, GPU (if any), torch version."
     cpu = platform.processor() or platform.machine()
@@ -159,7 +159,7 @@ def describe_hardware() -> str:
     gpu = f', GPU {torch.cuda.get_device_name(0)}' if torch.cuda.is_available() else ''
     return f'{cpu}, {os.cpu_count()} logical CPUs{gpu}, torch {torch.__version__}'
 
-
+# %% ../nbs/18_owndata.ipynb #6de1450c
 def _log_facts(log: Path) -> dict:
     "Wall time (first to last record) and device of a run's log.jsonl."
     recs = [json.loads(l) for l in log.read_text().splitlines() if l.strip()]
@@ -169,23 +169,18 @@ def _log_facts(log: Path) -> dict:
         out['device'] = start[0].get('device')
     return out
 
+# %% ../nbs/18_owndata.ipynb #99dd3387
+def _run_data(run: dict) -> dict:
+    "The datasets (and their roots) a checkpoint's run record names."
+    keys = ('data', 'root', 'unlabelled_data', 'unlabelled_root', 'pretrain_data', 'pretrain_root')
+    return {k: run[k] for k in keys if run.get(k) is not None}
+
 
 def run_facts(ck: dict, path) -> dict:
     "What a checkpoint (and the log.jsonl beside it) says about its training."
     cfg, run = ck['config'], ck.get('run') or {}
     stages = list(run.get('stages') or [])
-    data = {
-        k: run[k]
-        for k in (
-            'data',
-            'root',
-            'unlabelled_data',
-            'unlabelled_root',
-            'pretrain_data',
-            'pretrain_root',
-        )
-        if run.get(k) is not None
-    }
+    data = _run_data(run)
     out = {
         'kind': ck['kind'],
         'preset': cfg.get('name'),
@@ -202,7 +197,7 @@ def run_facts(ck: dict, path) -> dict:
         out.update(_log_facts(log))
     return out
 
-
+# %% ../nbs/18_owndata.ipynb #7e7c1292
 def card_metrics(checkpoint, n: int | None = None, device=None) -> dict:
     "Mean EPE and >3 px of a checkpoint on its preset's synthetic test split and on FlyingShapes."
     from bsdual.datasets import synthetic_dataset
@@ -229,7 +224,7 @@ def card_metrics(checkpoint, n: int | None = None, device=None) -> dict:
         }
     return out
 
-
+# %% ../nbs/18_owndata.ipynb #7c0885cd
 def _write_json(path: Path, obj) -> Path:
     "Write JSON atomically (temporary file, then os.replace)."
     tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp')
@@ -237,7 +232,25 @@ def _write_json(path: Path, obj) -> Path:
     os.replace(tmp, path)
     return path
 
+# %% ../nbs/18_owndata.ipynb #8296ef50
+def _copy_checkpoint(checkpoint, dst: Path) -> None:
+    "Copy `checkpoint` to `dst` atomically (nothing to do when it is that file)."
+    if Path(checkpoint).resolve() != dst.resolve():
+        tmp = dst.with_name(f'.{dst.name}.{os.getpid()}.tmp')
+        shutil.copyfile(checkpoint, tmp)
+        os.replace(tmp, dst)
 
+
+def _clear_default(d: Path, name: str) -> None:
+    "Unmark the default of every card in registry `d` but model `name`'s."
+    for c in list_models(d):
+        if c['name'] != name and c.get('default'):
+            _write_json(
+                Path(c['_card']),
+                {k: v for k, v in c.items() if k != '_card'} | {'default': False},
+            )
+
+# %% ../nbs/18_owndata.ipynb #8f780770
 def register_model(
     checkpoint,
     name: str,
@@ -255,10 +268,7 @@ def register_model(
     d = models_dir(registry)
     d.mkdir(parents=True, exist_ok=True)
     dst = d / f'{name}.pt'
-    if Path(checkpoint).resolve() != dst.resolve():
-        tmp = dst.with_name(f'.{dst.name}.{os.getpid()}.tmp')
-        shutil.copyfile(checkpoint, tmp)
-        os.replace(tmp, dst)
+    _copy_checkpoint(checkpoint, dst)
     facts = run_facts(ck, checkpoint)
     card = {
         'name': name,
@@ -274,12 +284,7 @@ def register_model(
         'default': bool(default),
     }
     if default:
-        for c in list_models(d):
-            if c['name'] != name and c.get('default'):
-                _write_json(
-                    Path(c['_card']),
-                    {k: v for k, v in c.items() if k != '_card'} | {'default': False},
-                )
+        _clear_default(d, name)
     _write_json(d / f'{name}.json', card)
     return card
 
@@ -301,6 +306,25 @@ def format_card(c: dict) -> str:
             lines.append(f'{k}: {json.dumps(v) if isinstance(v, (dict, list)) else v}')
     return '\n'.join(lines)
 
+# %% ../nbs/18_owndata.ipynb #a344f64f
+def _models_add_parser(sub) -> None:
+    "The options of `bsdual models add`, a subparser of `sub`."
+    a = sub.add_parser('add', help='register a checkpoint (copied into the registry)')
+    a.add_argument('checkpoint')
+    a.add_argument('--name', required=True)
+    a.add_argument('--default', action='store_true', help='make it the default model')
+    a.add_argument('--command', default=None, help='the exact command that trained it')
+    a.add_argument('--hardware', default=None, help='where it was trained [default: this machine]')
+    a.add_argument('--description', default='')
+    a.add_argument('--metrics', default=None, help='a JSON file of metrics for the card')
+    a.add_argument(
+        '--evaluate',
+        type=int,
+        default=0,
+        metavar='N',
+        help='measure the metrics on N synthetic test pairs of its preset',
+    )
+
 
 def models_parser() -> argparse.ArgumentParser:
     "The options of `bsdual models`."
@@ -320,51 +344,33 @@ def models_parser() -> argparse.ArgumentParser:
     s.add_argument('name', nargs='?')
     s = sub.add_parser('path', help="the verified checkpoint file of a model")
     s.add_argument('name', nargs='?')
-    a = sub.add_parser('add', help='register a checkpoint (copied into the registry)')
-    a.add_argument('checkpoint')
-    a.add_argument('--name', required=True)
-    a.add_argument('--default', action='store_true', help='make it the default model')
-    a.add_argument('--command', default=None, help='the exact command that trained it')
-    a.add_argument('--hardware', default=None, help='where it was trained [default: this machine]')
-    a.add_argument('--description', default='')
-    a.add_argument('--metrics', default=None, help='a JSON file of metrics for the card')
-    a.add_argument(
-        '--evaluate',
-        type=int,
-        default=0,
-        metavar='N',
-        help='measure the metrics on N synthetic test pairs of its preset',
-    )
+    _models_add_parser(sub)
     return p
 
+# %% ../nbs/18_owndata.ipynb #eb636fca
+def _models_list(registry) -> int:
+    "`bsdual models list`: one line per registered model."
+    cards, d = list_models(registry), models_dir(registry)
+    if not cards:
+        print(f'no models in {d}')
+        return 0
+    dflt = default_model(registry)
+    print(f'models in {d}:')
+    for c in cards:
+        ms = c.get('metrics', {})
+        m = ms.get('synthetic_test') or ms.get('endoscopic test') or {}   # lesson 18 / 19 cards
+        print(
+            f"  {'*' if c['name'] == dflt else ' '} {c['name']:20s} {c.get('kind', '?'):6s} "
+            f"preset {c.get('preset')} (S={c.get('max_disp')})  "
+            f"{c.get('size_bytes', 0) / 1e6:.1f} MB"
+            + (f"  synthetic test EPE {m['epe']}" if 'epe' in m else '')
+        )
+    print('(* = default)')
+    return 0
 
-def _models(argv) -> int:
-    "Body of `bsdual models`."
-    a = models_parser().parse_args(argv)
-    if a.cmd in (None, 'list'):
-        cards, d = list_models(a.registry), models_dir(a.registry)
-        if not cards:
-            print(f'no models in {d}')
-            return 0
-        dflt = default_model(a.registry)
-        print(f'models in {d}:')
-        for c in cards:
-            ms = c.get('metrics', {})
-            m = ms.get('synthetic_test') or ms.get('endoscopic test') or {}   # lesson 18 / 19 cards
-            print(
-                f"  {'*' if c['name'] == dflt else ' '} {c['name']:20s} {c.get('kind', '?'):6s} "
-                f"preset {c.get('preset')} (S={c.get('max_disp')})  "
-                f"{c.get('size_bytes', 0) / 1e6:.1f} MB"
-                + (f"  synthetic test EPE {m['epe']}" if 'epe' in m else '')
-            )
-        print('(* = default)')
-        return 0
-    if a.cmd == 'show':
-        print(format_card(model_card(a.name, a.registry)))
-        return 0
-    if a.cmd == 'path':
-        print(model_path(a.name, a.registry))
-        return 0
+# %% ../nbs/18_owndata.ipynb #f60fc240
+def _models_add(a) -> int:
+    "`bsdual models add`: register a checkpoint and print its card."
     metrics = json.loads(Path(a.metrics).read_text()) if a.metrics else {}
     if a.evaluate:
         metrics.update(card_metrics(a.checkpoint, a.evaluate))
@@ -374,7 +380,21 @@ def _models(argv) -> int:
     print(f"registered {c['name']} in {models_dir(a.registry)}\n{format_card(c)}")
     return 0
 
+# %% ../nbs/18_owndata.ipynb #3e58a884
+def _models(argv) -> int:
+    "Body of `bsdual models`."
+    a = models_parser().parse_args(argv)
+    if a.cmd in (None, 'list'):
+        return _models_list(a.registry)
+    if a.cmd == 'show':
+        print(format_card(model_card(a.name, a.registry)))
+        return 0
+    if a.cmd == 'path':
+        print(model_path(a.name, a.registry))
+        return 0
+    return _models_add(a)
 
+# %% ../nbs/18_owndata.ipynb #8b53facf
 def _cli(fn, argv, prog) -> int:
     "Run a CLI body: user errors become one line on stderr and exit status 2."
     try:
@@ -383,7 +403,7 @@ def _cli(fn, argv, prog) -> int:
         print(f'{prog}: error: {e}', file=sys.stderr)
         return 2
 
-
+# %% ../nbs/18_owndata.ipynb #1fc6b95d
 def models_main(argv=None) -> int:
     "`bsdual models [list | show NAME | path NAME | add CKPT --name NAME]`."
     return _cli(_models, argv, 'bsdual models')
@@ -398,7 +418,7 @@ MIN_SIDE = 32  # never predict on an image smaller than this (pixels)
 class SaturationWarning(UserWarning):
     "The prediction reaches the top of the model's range: larger disparities may be clipped."
 
-
+# %% ../nbs/18_owndata.ipynb #e9f9120c
 def resize_pair(left: torch.Tensor, right: torch.Tensor, scale: float):
     "Both images ([3,H,W] or [B,3,H,W]) resized by `scale` (bilinear, antialiased when shrinking)."
     if scale == 1:
@@ -415,14 +435,14 @@ def resize_pair(left: torch.Tensor, right: torch.Tensor, scale: float):
     l, r = f(left.float()), f(right.float())
     return (l[0], r[0]) if left.dim() == 3 else (l, r)
 
-
+# %% ../nbs/18_owndata.ipynb #1f0c332e
 def upsample_map(x: torch.Tensor, size, factor: float = 1.0) -> torch.Tensor:
     "A map [H',W'] or [B,H',W'] resized (bilinear) to `size` = (H, W) and multiplied by `factor`."
     y = x[None, None] if x.dim() == 2 else x[:, None]
     y = F.interpolate(y.float(), size=tuple(size), mode='bilinear', align_corners=False) * factor
     return y[0, 0] if x.dim() == 2 else y[:, 0]
 
-
+# %% ../nbs/18_owndata.ipynb #75004235
 def predict_at_scale(P, left, right, scale: float) -> dict:
     "P.predict on the pair resized by `scale`; disparity (x W/W_s), confidence back at full size."
     if scale == 1:
@@ -438,23 +458,62 @@ def predict_at_scale(P, left, right, scale: float) -> dict:
     out['conf'] = None if r.get('conf') is None else upsample_map(r['conf'], size).clamp(0, 1)
     return out
 
-
+# %% ../nbs/18_owndata.ipynb #d3436379
 def saturation(disp, max_disp: float) -> dict:
     "The saturation rule on disp in model pixels: {'p99', 'limit' (0.75 S), 'saturated'}."
     p99 = float(np.percentile(np.asarray(disp, np.float32), 99))
     lim = SATURATION_P99 * max_disp
     return {'p99': p99, 'limit': lim, 'saturated': p99 > lim}
 
-
+# %% ../nbs/18_owndata.ipynb #db607269
 def auto_start_scale(width: int, max_disp: int) -> float:
     "The first scale of 'auto': S / (width / 4), at most 1."
     return min(1.0, max_disp / (AUTO_WIDTH_FRACTION * width))
 
 
 def _min_scale(h: int, w: int) -> float:
+    "The smallest scale: the one that makes the shorter side MIN_SIDE pixels (at most 1)."
     return min(1.0, MIN_SIDE / min(h, w))
 
+# %% ../nbs/18_owndata.ipynb #de8a1819
+def _fixed_scale(scale) -> float:
+    "A --scale other than 'auto' as a float in (0, 4]; else a ValueError that says so."
+    try:
+        s = float(scale)
+    except (TypeError, ValueError):
+        raise ValueError(f'--scale {scale!r}: must be auto or a number') from None
+    if not 0 < s <= 4:
+        raise ValueError(f'--scale {scale!r}: must be auto or a number in (0, 4]')
+    return s
 
+# %% ../nbs/18_owndata.ipynb #7aa465b7
+def _refine_scale(P, left, right, r: dict, s: float, smin: float) -> tuple[dict, float]:
+    "(prediction, scale) after one refinement of scale s towards p99 = 0.6 S."
+    S = P.cfg.max_disp
+    st = saturation(r['disp'] * s, S)
+    if not st['saturated'] and st['p99'] > 0:  # one refinement towards p99 = 0.6 S
+        s1 = float(np.clip(s * AUTO_TARGET_P99 * S / st['p99'], smin, 1.0))
+        if abs(s1 - s) > 0.05 * s:
+            r1 = predict_at_scale(P, left, right, s1)
+            if not saturation(r1['disp'] * s1, S)['saturated']:
+                return r1, s1
+    return r, s
+
+# %% ../nbs/18_owndata.ipynb #73bf266d
+def _auto_scale(P, left, right, smin: float) -> tuple[dict, float]:
+    "(prediction, scale) that 'auto' settles on for a pair of tensors."
+    S = P.cfg.max_disp
+    s = max(smin, auto_start_scale(left.shape[-1], S))
+    r = predict_at_scale(P, left, right, s)
+    for _ in range(2):  # saturated: halve the scale
+        st = saturation(r['disp'] * s, S)
+        if not st['saturated'] or s <= smin:
+            break
+        s = max(smin, s / 2)
+        r = predict_at_scale(P, left, right, s)
+    return _refine_scale(P, left, right, r, s, smin)
+
+# %% ../nbs/18_owndata.ipynb #b94c4471
 def predict_scaled(P, left, right, scale='auto', warn: bool = True, source: str = 'pair') -> dict:
     "Predict at `scale` (a float, or 'auto'); adds 'scale', 'p99' and 'saturated' to the result."
     left, right = torch.as_tensor(left), torch.as_tensor(right)
@@ -466,36 +525,17 @@ def predict_scaled(P, left, right, scale='auto', warn: bool = True, source: str 
     h, w = left.shape[-2:]
     S, smin = P.cfg.max_disp, _min_scale(h, w)
     if scale != 'auto':
-        try:
-            s = float(scale)
-        except (TypeError, ValueError):
-            raise ValueError(f'--scale {scale!r}: must be auto or a number') from None
-        if not 0 < s <= 4:
-            raise ValueError(f'--scale {scale!r}: must be auto or a number in (0, 4]')
+        s = _fixed_scale(scale)
         r = predict_at_scale(P, left, right, s)
     else:
-        s = max(smin, auto_start_scale(w, S))
-        r = predict_at_scale(P, left, right, s)
-        for _ in range(2):  # saturated: halve the scale
-            st = saturation(r['disp'] * s, S)
-            if not st['saturated'] or s <= smin:
-                break
-            s = max(smin, s / 2)
-            r = predict_at_scale(P, left, right, s)
-        st = saturation(r['disp'] * s, S)
-        if not st['saturated'] and st['p99'] > 0:  # one refinement towards p99 = 0.6 S
-            s1 = float(np.clip(s * AUTO_TARGET_P99 * S / st['p99'], smin, 1.0))
-            if abs(s1 - s) > 0.05 * s:
-                r1 = predict_at_scale(P, left, right, s1)
-                if not saturation(r1['disp'] * s1, S)['saturated']:
-                    r, s = r1, s1
+        r, s = _auto_scale(P, left, right, smin)
     st = saturation(r['disp'] * s, S)
     r.update(scale=s, p99=st['p99'] / s, saturated=st['saturated'])
     if warn and st['saturated']:
         warnings.warn(saturation_message(r, S, source), SaturationWarning)
     return r
 
-
+# %% ../nbs/18_owndata.ipynb #2daf5543
 def saturation_message(r: dict, max_disp: int, source: str = 'pair') -> str:
     "The warning text of a saturated prediction."
     s = r['scale']
@@ -514,7 +554,7 @@ RECT_MEDIAN_PX, RECT_P90_PX, RECT_MIN_MATCHES = 1.0, 3.0, 20
 class UnrectifiedWarning(UserWarning):
     "A stereo pair whose matched features lie on different rows (the message names the pair)."
 
-
+# %% ../nbs/18_owndata.ipynb #704725f8
 def _u8(t: torch.Tensor) -> np.ndarray:
     "A [3,H,W] float RGB tensor as an OpenCV uint8 BGR image."
     return (t.permute(1, 2, 0).clamp(0, 1).numpy()[..., ::-1] * 255 + 0.5).astype(np.uint8)
@@ -531,7 +571,7 @@ def _grey8(img) -> np.ndarray:
         a = (np.clip(a, 0, 1) * 255 + 0.5).astype(np.uint8)
     return cv2.cvtColor(a[..., :3], cv2.COLOR_BGR2GRAY) if a.ndim == 3 else a
 
-
+# %% ../nbs/18_owndata.ipynb #4eb064fc
 def matched_points(left, right, n_features: int = 1000, ratio: float = 0.75):
     "(p_left, p_right) [N, 2] of ORB matches passing the ratio test and a RANSAC F-matrix fit."
     gl, gr = _grey8(left), _grey8(right)
@@ -562,13 +602,13 @@ def matched_points(left, right, n_features: int = 1000, ratio: float = 0.75):
         p1, p2 = p1[inl.ravel() == 1], p2[inl.ravel() == 1]
     return p1, p2
 
-
+# %% ../nbs/18_owndata.ipynb #a7234f0b
 def vertical_offsets(left, right, n_features: int = 1000, ratio: float = 0.75) -> np.ndarray:
     "The vertical offsets |y_L - y_R| (px) of the matches of `matched_points`."
     p1, p2 = matched_points(left, right, n_features, ratio)
     return np.abs(p1[:, 1] - p2[:, 1]).astype(np.float64)
 
-
+# %% ../nbs/18_owndata.ipynb #b7af0d5e
 def rectification_check(left, right) -> dict:
     "{'matches', 'median_dy', 'p90_dy', 'rectified': True | False | None (too few matches)}."
     dy = vertical_offsets(left, right)
@@ -582,7 +622,7 @@ def rectification_check(left, right) -> dict:
         'rectified': med <= RECT_MEDIAN_PX and p90 <= RECT_P90_PX,
     }
 
-
+# %% ../nbs/18_owndata.ipynb #4cdd486e
 def unrectified_message(check: dict, source: str) -> str:
     "The warning text for a pair that failed the check."
     return (
@@ -593,7 +633,7 @@ def unrectified_message(check: dict, source: str) -> str:
         "rectify it first (bsdual rectify --calib ...)"
     )
 
-
+# %% ../nbs/18_owndata.ipynb #80ddfb78
 def warn_if_unrectified(left, right, source: str = 'pair') -> dict:
     "Run the check; an UnrectifiedWarning naming `source` when the pair fails it."
     c = rectification_check(left, right)
@@ -601,7 +641,7 @@ def warn_if_unrectified(left, right, source: str = 'pair') -> dict:
         warnings.warn(unrectified_message(c, source), UnrectifiedWarning)
     return c
 
-
+# %% ../nbs/18_owndata.ipynb #e4ab518f
 def check_dataset(ds, n: int = 3) -> list[dict]:
     "The check on n pairs spread over a dataset (first, middle, last); one warning for the worst."
     idx = sorted({int(round(x)) for x in np.linspace(0, len(ds) - 1, min(n, len(ds)))})
@@ -618,7 +658,7 @@ def check_dataset(ds, n: int = 3) -> list[dict]:
         warnings.warn(unrectified_message(w, src), UnrectifiedWarning)
     return res
 
-# %% ../nbs/18_owndata.ipynb #704725f8
+# %% ../nbs/18_owndata.ipynb #65847d25
 def derectify(img: np.ndarray, K: np.ndarray, rvec_deg) -> np.ndarray:
     "The view of a camera rotated by the rotation vector `rvec_deg` (degrees): warp by K R K^-1."
     Rq = cv2.Rodrigues(np.deg2rad(np.asarray(rvec_deg, np.float64)).reshape(3, 1))[0]
@@ -630,7 +670,7 @@ DISP_EXTS = ('.pfm', '.png', '.npy')
 CALIB_NAMES = ('calib.yaml', 'calib.yml', 'calib.json', 'calib.txt')
 RAW_KEYS = (('K1', 'M1'), 'D1', ('K2', 'M2'), 'D2', 'R', 'T')
 
-
+# %% ../nbs/18_owndata.ipynb #d024af9d
 def read_disp(path) -> np.ndarray:
     "A disparity map float32 [H, W] from PFM, 16-bit PNG (value / 256, 0 = unknown) or .npy."
     p = Path(path)
@@ -654,7 +694,7 @@ def read_disp(path) -> np.ndarray:
         return d.astype(np.float32)
     raise DatasetError(f'{p}: unknown disparity format {ext!r} (use {", ".join(DISP_EXTS)})')
 
-
+# %% ../nbs/18_owndata.ipynb #d2ea4ee3
 def write_disp(path, disp) -> Path:
     "Write a disparity map by extension: .pfm (NaN -> inf), .png (x256, 0 = unknown) or .npy."
     p = Path(path)
@@ -670,7 +710,7 @@ def write_disp(path, disp) -> Path:
         return p
     raise DatasetError(f'{p}: unknown disparity format {ext!r} (use {", ".join(DISP_EXTS)})')
 
-
+# %% ../nbs/18_owndata.ipynb #947de7e9
 def match_names(left_dir, right_dir, exts=IMAGE_EXTS) -> list[tuple[str, Path, Path]]:
     "[(stem, left, right)] for the same file names in two folders; one error listing any mismatch."
     ld, rd = _dir(left_dir, 'left image folder'), _dir(right_dir, 'right image folder')
@@ -691,10 +731,9 @@ def match_names(left_dir, right_dir, exts=IMAGE_EXTS) -> list[tuple[str, Path, P
         raise DatasetError(f'{ld}: two images share a name (e.g. a.png, a.jpg)')
     return [(Path(n).stem, ls[n], rs[n]) for n in sorted(ls)]
 
-# %% ../nbs/18_owndata.ipynb #d024af9d
-def read_stereo_calib(path) -> dict:
-    "An OpenCV stereo calibration (YAML/XML/JSON: K1, D1, K2, D2, R, T) as float64 arrays, checked."
-    c = read_filestorage(path, required=RAW_KEYS)
+# %% ../nbs/18_owndata.ipynb #fc2af6e1
+def _calib_arrays(path, c: dict) -> dict:
+    "K1, D1, K2, D2, R, T of a read calibration file `c` (M1/M2 for K1/K2), each a numpy array."
     out = {
         'K1': c.get('K1', c.get('M1')),
         'D1': c['D1'],
@@ -706,8 +745,11 @@ def read_stereo_calib(path) -> dict:
     for k, v in out.items():
         if not isinstance(v, np.ndarray):
             raise DatasetError(f'{path}: calibration key {k!r} is not a matrix')
-    if out['R'].size == 3:
-        out['R'] = cv2.Rodrigues(out['R'].reshape(3, 1))[0]  # rotation vector
+    return out
+
+# %% ../nbs/18_owndata.ipynb #1799ea28
+def _check_calib_sizes(path, out: dict) -> None:
+    "A DatasetError naming the key of a raw calibration whose matrix has the wrong size."
     for k, n in (('K1', 9), ('K2', 9), ('R', 9), ('T', 3)):
         if out[k].size != n:
             raise DatasetError(
@@ -719,6 +761,15 @@ def read_stereo_calib(path) -> dict:
                 f'{path}: calibration key {k!r} has {out[k].size} values '
                 '(OpenCV takes 4, 5, 8, 12 or 14)'
             )
+
+# %% ../nbs/18_owndata.ipynb #84c66a16
+def read_stereo_calib(path) -> dict:
+    "An OpenCV stereo calibration (YAML/XML/JSON: K1, D1, K2, D2, R, T) as float64 arrays, checked."
+    c = read_filestorage(path, required=RAW_KEYS)
+    out = _calib_arrays(path, c)
+    if out['R'].size == 3:
+        out['R'] = cv2.Rodrigues(out['R'].reshape(3, 1))[0]  # rotation vector
+    _check_calib_sizes(path, out)
     return {
         'K1': out['K1'].reshape(3, 3),
         'D1': out['D1'].reshape(1, -1),
@@ -728,7 +779,7 @@ def read_stereo_calib(path) -> dict:
         'T': out['T'].reshape(3, 1),
     }
 
-
+# %% ../nbs/18_owndata.ipynb #e2192e0a
 def load_calibration(path) -> dict:
     "{'path', 'raw': K1..T or None, 'rect': {f, baseline, doffs[, cx, cy, Q]} or None} of a file."
     path = Path(path)
@@ -746,7 +797,7 @@ def load_calibration(path) -> dict:
         'calibration needs K1, D1, K2, D2, R, T; a rectified one P1 and P2, or f and baseline)'
     )
 
-
+# %% ../nbs/18_owndata.ipynb #98b15969
 def find_calibration(*folders) -> Path | None:
     "The first of CALIB_NAMES found in `folders`, or None."
     for d in folders:
@@ -755,7 +806,7 @@ def find_calibration(*folders) -> Path | None:
                 return Path(d) / n
     return None
 
-# %% ../nbs/18_owndata.ipynb #d2ea4ee3
+# %% ../nbs/18_owndata.ipynb #9c5f0561
 def _scale_calib(k: dict, s: float, w: int, h: int) -> dict:
     "A rectified calibration after resizing by s (f, cx, cy, doffs scale; the baseline does not)."
     cx, cy = k.get('cx', (w - 1) / 2), k.get('cy', (h - 1) / 2)
@@ -769,7 +820,7 @@ def _scale_calib(k: dict, s: float, w: int, h: int) -> dict:
         'Q': q_matrix(f, cx * s, cy * s, k['baseline'], dof),
     }
 
-
+# %% ../nbs/18_owndata.ipynb #6374b98c
 def _select(items: list, split: str, holdout: int) -> list:
     "Every holdout-th item for split 'heldout', the others for any other split (0: all)."
     if not holdout:
@@ -779,7 +830,46 @@ def _select(items: list, split: str, holdout: int) -> list:
     k = int(holdout)
     return [it for i, it in enumerate(items) if (i % k == k - 1) == (split == 'heldout')]
 
+# %% ../nbs/18_owndata.ipynb #5b6b80a9
+def _rectify_cached(cache: dict, raw: dict, L: np.ndarray, R: np.ndarray):
+    "Rectify a pair with the raw calibration `raw`, maps cached by size: (L, R, rectified calib)."
+    h, w = L.shape[:2]
+    if (w, h) not in cache:
+        cache[(w, h)] = stereo_rectify(raw, (w, h))
+    rect = cache[(w, h)]
+    L, R = rectify_pair(L, R, rect)
+    k = {
+        'f': rect['f'],
+        'baseline': rect['baseline'],
+        'doffs': rect['doffs'],
+        'Q': rect['Q'],
+    }
+    return L, R, k
 
+# %% ../nbs/18_owndata.ipynb #e912a546
+def _cv_resize(L: np.ndarray, R: np.ndarray, disp, s: float, w: int, h: int):
+    "(L, R, disp) of a W x H pair resized by s with OpenCV; disp may be None."
+    size = (max(1, round(w * s)), max(1, round(h * s)))
+    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+    L, R = cv2.resize(L, size, interpolation=interp), cv2.resize(R, size, interpolation=interp)
+    if disp is not None:
+        disp = cv2.resize(
+            np.where(np.isfinite(disp), disp, 0).astype(np.float32),
+            size,
+            interpolation=cv2.INTER_NEAREST,
+        ) * (size[0] / w)
+    return L, R, disp
+
+# %% ../nbs/18_owndata.ipynb #6dff4e4f
+def _check_same_size(L: np.ndarray, R: np.ndarray, src: str) -> None:
+    "A DatasetError naming `src` when the decoded views L and R differ in size."
+    if L.shape != R.shape:
+        raise DatasetError(
+            f'{src}: left/right size mismatch: {L.shape[1]}x{L.shape[0]} vs '
+            f'{R.shape[1]}x{R.shape[0]} (W x H)'
+        )
+
+# %% ../nbs/18_owndata.ipynb #911a413f
 class _Pairs(StereoDataset):
     "Shared by FolderStereo and VideoStereo: calibration, rectification, scale, the sample dict."
 
@@ -802,45 +892,55 @@ class _Pairs(StereoDataset):
 
     def _finish(self, name, L, R, disp, src) -> dict:
         "Rectify, resize and wrap one decoded pair (OpenCV images) as a sample dict."
-        if L.shape != R.shape:
-            raise DatasetError(
-                f'{src}: left/right size mismatch: {L.shape[1]}x{L.shape[0]} vs '
-                f'{R.shape[1]}x{R.shape[0]} (W x H)'
-            )
+        _check_same_size(L, R, src)
         h, w = L.shape[:2]
         k = None
         if self.rectify:
-            if (w, h) not in self._rect:
-                self._rect[(w, h)] = stereo_rectify(self.calib['raw'], (w, h))
-            rect = self._rect[(w, h)]
-            L, R = rectify_pair(L, R, rect)
-            k = {
-                'f': rect['f'],
-                'baseline': rect['baseline'],
-                'doffs': rect['doffs'],
-                'Q': rect['Q'],
-            }
+            L, R, k = _rectify_cached(self._rect, self.calib['raw'], L, R)
         elif self.calib is not None:
             k = self.calib['rect']
         s = self.scale
         if s != 1:
-            size = (max(1, round(w * s)), max(1, round(h * s)))
-            interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
-            L, R = cv2.resize(L, size, interpolation=interp), cv2.resize(
-                R, size, interpolation=interp
-            )
-            if disp is not None:
-                disp = cv2.resize(
-                    np.where(np.isfinite(disp), disp, 0).astype(np.float32),
-                    size,
-                    interpolation=cv2.INTER_NEAREST,
-                ) * (size[0] / w)
+            L, R, disp = _cv_resize(L, R, disp, s, w, h)
         kw = {} if k is None else _scale_calib(k, L.shape[1] / w, w, h)
         return make_sample(
             name, image_to_tensor(L, src), image_to_tensor(R, src), disp, source=src, **kw
         )
 
-# %% ../nbs/18_owndata.ipynb #947de7e9
+# %% ../nbs/18_owndata.ipynb #c5a6da69
+def _folder_base(root: Path, split: str) -> Path:
+    "The folder of a split that holds left/ and right/: ROOT/SPLIT if it has left/, else ROOT."
+    sub = root / split if split != 'heldout' else None
+    base = sub if sub is not None and (sub / 'left').is_dir() else root
+    if not (base / 'left').is_dir() or not (base / 'right').is_dir():
+        raise DatasetError(
+            f'{base}: a folder dataset needs left/ and right/ subfolders (same file names)'
+        )
+    return base
+
+# %% ../nbs/18_owndata.ipynb #fc84332a
+def _folder_disp(ds, base: Path, items: list) -> None:
+    "Add each item's disparity file of BASE/disp/ as it['disp']; one error for what is wrong."
+    if ds.rectify:
+        raise DatasetError(
+            f'{base}: ground truth with a raw calibration ({ds.calib["path"]}): the '
+            'disparity must belong to rectified images; rectify first (bsdual rectify)'
+        )
+    dd = _dir(base / 'disp', 'disparity folder disp/ (labelled=True)')
+    have = {}
+    for p in dd.iterdir():
+        if p.suffix.lower() in DISP_EXTS:
+            have.setdefault(p.stem, p)
+    miss = [it['name'] for it in items if it['name'] not in have]
+    if miss:
+        raise DatasetError(
+            f'{dd}: no disparity ({"/".join(DISP_EXTS)}) for {", ".join(miss[:5])}'
+            + (f' ... ({len(miss)} in all)' if len(miss) > 5 else '')
+        )
+    for it in items:
+        it['disp'] = have[it['name']]
+
+# %% ../nbs/18_owndata.ipynb #020be432
 class FolderStereo(_Pairs):
     "Your pairs: ROOT/left/, ROOT/right/ (same names), optional ROOT/disp/ and a calibration."
 
@@ -856,39 +956,18 @@ class FolderStereo(_Pairs):
         check: bool = True,
     ):
         root = _dir(root, 'folder dataset root')
-        sub = root / split if split != 'heldout' else None
-        base = sub if sub is not None and (sub / 'left').is_dir() else root
-        if not (base / 'left').is_dir() or not (base / 'right').is_dir():
-            raise DatasetError(
-                f'{base}: a folder dataset needs left/ and right/ subfolders (same file names)'
-            )
+        base = _folder_base(root, split)
         self._setup(calib if calib is not None else find_calibration(base, root), rectify, scale)
         pairs = match_names(base / 'left', base / 'right')
         items = [{'name': n, 'left': l, 'right': r} for n, l, r in pairs]
         if labelled:
-            if self.rectify:
-                raise DatasetError(
-                    f'{base}: ground truth with a raw calibration ({self.calib["path"]}): the '
-                    'disparity must belong to rectified images; rectify first (bsdual rectify)'
-                )
-            dd = _dir(base / 'disp', 'disparity folder disp/ (labelled=True)')
-            have = {}
-            for p in dd.iterdir():
-                if p.suffix.lower() in DISP_EXTS:
-                    have.setdefault(p.stem, p)
-            miss = [it['name'] for it in items if it['name'] not in have]
-            if miss:
-                raise DatasetError(
-                    f'{dd}: no disparity ({"/".join(DISP_EXTS)}) for {", ".join(miss[:5])}'
-                    + (f' ... ({len(miss)} in all)' if len(miss) > 5 else '')
-                )
-            for it in items:
-                it['disp'] = have[it['name']]
+            _folder_disp(self, base, items)
         self.base = base
         super().__init__(_select(items, split, holdout), labelled, root)
         self.check = check_dataset(self) if check else None
 
     def load(self, it) -> dict:
+        "Decode one pair (and its disparity) and finish it as a sample."
         src = f"{it['left']} / {it['right']}"
         L, R = _decode(it['left'], 'left image'), _decode(it['right'], 'right image')
         d = read_disp(it['disp']) if self.labelled else None
@@ -899,7 +978,7 @@ class FolderStereo(_Pairs):
             )
         return self._finish(it['name'], L, R, d, src)
 
-# %% ../nbs/18_owndata.ipynb #fc2af6e1
+# %% ../nbs/18_owndata.ipynb #b1b244c0
 def rectified_calib(f: float, baseline: float, cx: float, cy: float, doffs: float = 0.0) -> dict:
     "The projections P1, P2 and Q of a rectified pair (OpenCV's stereoRectify convention)."
     P1 = np.array([[f, 0, cx, 0], [0, f, cy, 0], [0, 0, 1, 0]], np.float64)
@@ -908,7 +987,7 @@ def rectified_calib(f: float, baseline: float, cx: float, cy: float, doffs: floa
     P2[0, 3] = -f * baseline
     return {'P1': P1, 'P2': P2, 'Q': q_matrix(f, cx, cy, baseline, doffs)}
 
-
+# %% ../nbs/18_owndata.ipynb #ac46945a
 def example_folder(
     root,
     n: int = 3,
@@ -941,7 +1020,7 @@ def example_folder(
 VIDEO_EXTS = ('.mp4', '.avi', '.mov', '.mkv', '.m4v', '.mpg', '.mpeg', '.wmv', '.webm', '.mjpeg')
 LAYOUTS = ('auto', 'sbs', 'tb', 'two')
 
-
+# %% ../nbs/18_owndata.ipynb #5b66d258
 def open_video(path) -> cv2.VideoCapture:
     "An opened cv2.VideoCapture whose first frame decodes; else one error naming the file."
     p = Path(path)
@@ -957,7 +1036,7 @@ def open_video(path) -> cv2.VideoCapture:
     cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
     return cap
 
-
+# %% ../nbs/18_owndata.ipynb #97f23043
 def video_size(path) -> tuple[int, int]:
     "(width, height) of a video's frames (read from its first frame)."
     cap = open_video(path)
@@ -966,7 +1045,7 @@ def video_size(path) -> tuple[int, int]:
     cap.release()
     return fr.shape[1], fr.shape[0]
 
-
+# %% ../nbs/18_owndata.ipynb #5e3b39a0
 def split_frame(frame: np.ndarray, layout: str, source: str = 'frame'):
     "One frame of a side-by-side ('sbs') or top-bottom ('tb') video as (left, right)."
     h, w = frame.shape[:2]
@@ -986,29 +1065,46 @@ def split_frame(frame: np.ndarray, layout: str, source: str = 'frame'):
         f"{source}: layout {layout!r} has no single frame to split (use 'sbs' or 'tb')"
     )
 
-
+# %% ../nbs/18_owndata.ipynb #b0610f20
 def _videos_in(folder: Path) -> list[Path]:
+    "The video files of a folder, sorted."
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in VIDEO_EXTS and p.is_file())
 
 
+def _folder_video(root: Path, right, layout: str) -> tuple:
+    "(left, right, 'two') for a folder of left.* and right.* videos, else (its video, None, None)."
+    vids = _videos_in(root)
+    by = {p.stem.lower(): p for p in vids}
+    if right is None and 'left' in by and 'right' in by:
+        if layout not in ('auto', 'two'):
+            raise DatasetError(f'{root}: holds left/right videos, but layout is {layout!r}')
+        return by['left'], by['right'], 'two'
+    if len(vids) != 1:
+        raise DatasetError(
+            f'{root}: expected one stereo video, or left.* and right.* videos; found '
+            f'{", ".join(p.name for p in vids) or "no video"} ({", ".join(VIDEO_EXTS)})'
+        )
+    return vids[0], None, None
+
+# %% ../nbs/18_owndata.ipynb #44bc4012
+def _guess_layout(video: Path, w: int, h: int) -> str:
+    "'sbs' for w x h frames at least twice as wide as high, 'tb' for frames at least as high."
+    if w >= 2 * h:
+        return 'sbs'
+    if h >= w:
+        return 'tb'
+    raise DatasetError(f'{video}: cannot tell the layout of {w}x{h} frames: give layout sbs or tb')
+
+# %% ../nbs/18_owndata.ipynb #8191f773
 def resolve_video(root, right=None, layout: str = 'auto') -> tuple[Path, Path | None, str]:
     "(left or combined video, right video or None, layout) from a file, a folder or two files."
     root = Path(root)
     if layout not in LAYOUTS:
         raise DatasetError(f'layout {layout!r}: choose from {", ".join(LAYOUTS)}')
     if root.is_dir():
-        vids = _videos_in(root)
-        by = {p.stem.lower(): p for p in vids}
-        if right is None and 'left' in by and 'right' in by:
-            if layout not in ('auto', 'two'):
-                raise DatasetError(f'{root}: holds left/right videos, but layout is {layout!r}')
-            return by['left'], by['right'], 'two'
-        if len(vids) != 1:
-            raise DatasetError(
-                f'{root}: expected one stereo video, or left.* and right.* videos; found '
-                f'{", ".join(p.name for p in vids) or "no video"} ({", ".join(VIDEO_EXTS)})'
-            )
-        root = vids[0]
+        root, rv, two = _folder_video(root, right, layout)
+        if two:
+            return root, rv, two
     if right is not None or layout == 'two':
         if right is None:
             raise DatasetError(f"{root}: layout 'two' needs the right video (right=... / --right)")
@@ -1017,17 +1113,10 @@ def resolve_video(root, right=None, layout: str = 'auto') -> tuple[Path, Path | 
         return root, Path(right), 'two'
     w, h = video_size(root)
     if layout == 'auto':
-        if w >= 2 * h:
-            layout = 'sbs'
-        elif h >= w:
-            layout = 'tb'
-        else:
-            raise DatasetError(
-                f'{root}: cannot tell the layout of {w}x{h} frames: give layout sbs or tb'
-            )
+        layout = _guess_layout(root, w, h)
     return root, None, layout
 
-
+# %% ../nbs/18_owndata.ipynb #e3cbdff4
 def video_pairs(
     video,
     right=None,
@@ -1059,7 +1148,36 @@ def video_pairs(
         for c in caps:
             c.release()
 
-# %% ../nbs/18_owndata.ipynb #5b66d258
+# %% ../nbs/18_owndata.ipynb #2200a5dd
+def _frames_calib(out: Path, calib):
+    "The loaded raw calibration `calib` (None without one), once OUT is found absent or empty."
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise DatasetError(f'{out}: exists and is not empty')
+    cal = load_calibration(calib) if calib is not None else None
+    if cal is not None and cal['raw'] is None:
+        raise DatasetError(f'{calib}: --calib for frames must be a raw calibration (K1..T)')
+    return cal
+
+# %% ../nbs/18_owndata.ipynb #41c6aef9
+def _write_pairs(tmp: Path, pairs, video, cal, ext: str, progress: bool):
+    "Write (index, L, R) pairs to TMP/left, TMP/right (rectified with `cal`): (count, rect)."
+    from tqdm.auto import tqdm
+
+    rect, n = None, 0
+    for i, L, R in tqdm(pairs, disable=not progress, unit='pair'):
+        if L.shape != R.shape:
+            raise DatasetError(f'{video} frame {i}: left and right differ in size')
+        if cal is not None:
+            rect = rect or stereo_rectify(cal['raw'], (L.shape[1], L.shape[0]))
+            L, R = rectify_pair(L, R, rect)
+        for side, im in (('left', L), ('right', R)):
+            (tmp / side).mkdir(exist_ok=True)
+            if not cv2.imwrite(str(tmp / side / f'frame_{i:06d}{ext}'), im):
+                raise DatasetError(f'{tmp}: cannot write {ext} images')
+        n += 1
+    return n, rect
+
+# %% ../nbs/18_owndata.ipynb #525ce044
 def write_frames(
     video,
     out,
@@ -1074,32 +1192,12 @@ def write_frames(
 ) -> int:
     "Write a stereo video's pairs as OUT/left/frame_N.png, OUT/right/frame_N.png; the count."
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise DatasetError(f'{out}: exists and is not empty')
-    cal = load_calibration(calib) if calib is not None else None
-    if cal is not None and cal['raw'] is None:
-        raise DatasetError(f'{calib}: --calib for frames must be a raw calibration (K1..T)')
+    cal = _frames_calib(out, calib)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f'.{out.name}.', dir=out.parent))
-    rect, n = None, 0
     try:
-        from tqdm.auto import tqdm
-
-        for i, L, R in tqdm(
-            video_pairs(video, right, layout, stride, start, max_frames),
-            disable=not progress,
-            unit='pair',
-        ):
-            if L.shape != R.shape:
-                raise DatasetError(f'{video} frame {i}: left and right differ in size')
-            if cal is not None:
-                rect = rect or stereo_rectify(cal['raw'], (L.shape[1], L.shape[0]))
-                L, R = rectify_pair(L, R, rect)
-            for side, im in (('left', L), ('right', R)):
-                (tmp / side).mkdir(exist_ok=True)
-                if not cv2.imwrite(str(tmp / side / f'frame_{i:06d}{ext}'), im):
-                    raise DatasetError(f'{tmp}: cannot write {ext} images')
-            n += 1
+        pairs = video_pairs(video, right, layout, stride, start, max_frames)
+        n, rect = _write_pairs(tmp, pairs, video, cal, ext, progress)
         if n == 0:
             raise DatasetError(f'{video}: no frame selected (start={start}, stride={stride})')
         if rect is not None:
@@ -1117,59 +1215,80 @@ def write_frames(
             shutil.rmtree(tmp)
     return n
 
-# %% ../nbs/18_owndata.ipynb #97f23043
+# %% ../nbs/18_owndata.ipynb #f045e8b6
+def _frames_parser() -> argparse.ArgumentParser:
+    "The options of `bsdual frames`."
+    p = argparse.ArgumentParser(
+        prog='bsdual frames',
+        description='Write the pairs of a stereo video as a '
+        'folder dataset: OUT/left/frame_N.png, OUT/right/frame_N.png (N = frame index).',
+    )
+    p.add_argument(
+        'video',
+        help='the video (side by side or top-bottom), the left video (with --right), '
+        'or a folder holding left.* and right.* videos',
+    )
+    p.add_argument('--out', required=True, help='output folder (must not exist, or be empty)')
+    p.add_argument('--right', default=None, help='the right video, for two files')
+    p.add_argument(
+        '--layout',
+        default='auto',
+        choices=LAYOUTS,
+        help='sbs, tb, two, or auto (from the frame size) [auto]',
+    )
+    p.add_argument('--stride', type=int, default=1, help='keep every N-th frame [1]')
+    p.add_argument('--start', type=int, default=0, help='first frame [0]')
+    p.add_argument('--max-frames', type=int, default=None, help='at most this many pairs')
+    p.add_argument(
+        '--calib',
+        default=None,
+        help='a raw stereo calibration: rectify the frames as they are written',
+    )
+    p.add_argument('--quiet', action='store_true')
+    return p
+
+# %% ../nbs/18_owndata.ipynb #7bb43abb
+def _frames(argv) -> int:
+    "Body of `bsdual frames`."
+    a = _frames_parser().parse_args(argv)
+    n = write_frames(
+        a.video,
+        a.out,
+        a.right,
+        a.layout,
+        a.stride,
+        a.start,
+        a.max_frames,
+        a.calib,
+        progress=not a.quiet,
+    )
+    print(
+        f'wrote {n} pairs to {a.out}/left and {a.out}/right'
+        + (f' (rectified; {a.out}/calib.yaml)' if a.calib else '')
+    )
+    return 0
+
+
 def frames_main(argv=None) -> int:
     "`bsdual frames VIDEO --out DIR [--right VIDEO] [--layout L] [--stride N] [...]`."
+    return _cli(_frames, argv, 'bsdual frames')
 
-    def body(argv):
-        p = argparse.ArgumentParser(
-            prog='bsdual frames',
-            description='Write the pairs of a stereo video as a '
-            'folder dataset: OUT/left/frame_N.png, OUT/right/frame_N.png (N = frame index).',
-        )
-        p.add_argument(
-            'video',
-            help='the video (side by side or top-bottom), the left video (with --right), '
-            'or a folder holding left.* and right.* videos',
-        )
-        p.add_argument('--out', required=True, help='output folder (must not exist, or be empty)')
-        p.add_argument('--right', default=None, help='the right video, for two files')
-        p.add_argument(
-            '--layout',
-            default='auto',
-            choices=LAYOUTS,
-            help='sbs, tb, two, or auto (from the frame size) [auto]',
-        )
-        p.add_argument('--stride', type=int, default=1, help='keep every N-th frame [1]')
-        p.add_argument('--start', type=int, default=0, help='first frame [0]')
-        p.add_argument('--max-frames', type=int, default=None, help='at most this many pairs')
-        p.add_argument(
-            '--calib',
-            default=None,
-            help='a raw stereo calibration: rectify the frames as they are written',
-        )
-        p.add_argument('--quiet', action='store_true')
-        a = p.parse_args(argv)
-        n = write_frames(
-            a.video,
-            a.out,
-            a.right,
-            a.layout,
-            a.stride,
-            a.start,
-            a.max_frames,
-            a.calib,
-            progress=not a.quiet,
-        )
-        print(
-            f'wrote {n} pairs to {a.out}/left and {a.out}/right'
-            + (f' (rectified; {a.out}/calib.yaml)' if a.calib else '')
-        )
-        return 0
+# %% ../nbs/18_owndata.ipynb #86fbaa0c
+def _frame_indices(video: Path, right_video, start: int, stride: int, max_frames) -> list[int]:
+    "The frame indices a VideoStereo reads (at most max_frames; a warning when the files differ)."
+    if int(stride) < 1 or int(start) < 0:
+        raise DatasetError(f'stride={stride} must be >= 1, start={start} >= 0')
+    n = _video_frames(video)
+    if right_video is not None:
+        nr = _video_frames(right_video)
+        if nr != n:
+            warnings.warn(
+                f'{video} has {n} frames, {right_video} {nr}: using the first {min(n, nr)}'
+            )
+        n = min(n, nr)
+    return list(range(int(start), n, int(stride)))[:max_frames]
 
-    return _cli(body, argv, 'bsdual frames')
-
-# %% ../nbs/18_owndata.ipynb #5e3b39a0
+# %% ../nbs/18_owndata.ipynb #6629f5c7
 class VideoStereo(_Pairs):
     "Unlabelled pairs of a stereo video (sbs, tb or two files), decoded with OpenCV on demand."
 
@@ -1192,18 +1311,7 @@ class VideoStereo(_Pairs):
         if labelled:
             raise DatasetError(f'{root}: a video has no ground truth (use labelled=False)')
         self.video, self.right_video, self.layout = resolve_video(root, right, layout)
-        if int(stride) < 1 or int(start) < 0:
-            raise DatasetError(f'stride={stride} must be >= 1, start={start} >= 0')
-        n = _video_frames(self.video)
-        if self.right_video is not None:
-            nr = _video_frames(self.right_video)
-            if nr != n:
-                warnings.warn(
-                    f'{self.video} has {n} frames, {self.right_video} {nr}: '
-                    f'using the first {min(n, nr)}'
-                )
-            n = min(n, nr)
-        idx = list(range(int(start), n, int(stride)))[:max_frames]
+        idx = _frame_indices(self.video, self.right_video, start, stride, max_frames)
         folder = self.video.parent
         self._setup(calib if calib is not None else find_calibration(folder), rectify, scale)
         items = [{'name': f'{self.video.stem}/frame_{i:06d}', 'frame': i} for i in idx]
@@ -1211,37 +1319,52 @@ class VideoStereo(_Pairs):
         super().__init__(_select(items, split, holdout), False, folder)
         self.check = check_dataset(self) if check else None
 
-    def _read(self, i: int):
-        "Frame i of each file (sequential reads when frames come in order, else a seek)."
-        if self._caps is None or self._caps[0] != os.getpid():
-            vids = [self.video] + ([self.right_video] if self.right_video else [])
-            self._caps = (os.getpid(), [open_video(v) for v in vids], [0] * len(vids))
-        _, caps, pos = self._caps
-        frs = []
-        for j, c in enumerate(caps):
-            if not 0 <= i - pos[j] < 16:
-                c.set(cv2.CAP_PROP_POS_FRAMES, i)
-                pos[j] = i
-            while pos[j] < i:
-                c.grab()
-                pos[j] += 1
-            ok, fr = c.read()
-            pos[j] += 1
-            if not ok:
-                raise DatasetError(
-                    f'{self.video if j == 0 else self.right_video}: cannot decode frame {i}'
-                )
-            frs.append(fr)
-        return frs
-
-    def load(self, it) -> dict:
-        frs = self._read(it['frame'])
-        src = f"{self.video} frame {it['frame']}"
-        L, R = split_frame(frs[0], self.layout, src) if len(frs) == 1 else frs
-        return self._finish(it['name'], L, R, None, src)
-
     def __getstate__(self):
         return {**self.__dict__, '_caps': None}  # captures do not cross process boundaries
+
+# %% ../nbs/18_owndata.ipynb #53ba6b8d
+def _read_frame(c: cv2.VideoCapture, pos: list, j: int, i: int):
+    "(ok, frame) of frame i of capture c, whose next frame is pos[j] (updated)."
+    if not 0 <= i - pos[j] < 16:
+        c.set(cv2.CAP_PROP_POS_FRAMES, i)
+        pos[j] = i
+    while pos[j] < i:
+        c.grab()
+        pos[j] += 1
+    ok, fr = c.read()
+    pos[j] += 1
+    return ok, fr
+
+# %% ../nbs/18_owndata.ipynb #147332ed
+def _video_read(self: VideoStereo, i: int):
+    "Frame i of each file (sequential reads when frames come in order, else a seek)."
+    if self._caps is None or self._caps[0] != os.getpid():
+        vids = [self.video] + ([self.right_video] if self.right_video else [])
+        self._caps = (os.getpid(), [open_video(v) for v in vids], [0] * len(vids))
+    _, caps, pos = self._caps
+    frs = []
+    for j, c in enumerate(caps):
+        ok, fr = _read_frame(c, pos, j, i)
+        if not ok:
+            raise DatasetError(
+                f'{self.video if j == 0 else self.right_video}: cannot decode frame {i}'
+            )
+        frs.append(fr)
+    return frs
+
+
+VideoStereo._read = _video_read
+
+# %% ../nbs/18_owndata.ipynb #6fe9f727
+def _video_load(self: VideoStereo, it) -> dict:
+    "Decode one frame (or one of each file) and finish it as a sample."
+    frs = self._read(it['frame'])
+    src = f"{self.video} frame {it['frame']}"
+    L, R = split_frame(frs[0], self.layout, src) if len(frs) == 1 else frs
+    return self._finish(it['name'], L, R, None, src)
+
+
+VideoStereo.load = _video_load
 
 # %% ../nbs/18_owndata.ipynb #87e7bb12
 def example_video(
@@ -1287,14 +1410,14 @@ def rectify_images(left: np.ndarray, right: np.ndarray, calib, alpha: float = 0.
     L, R = rectify_pair(left, right, rect)
     return L, R, rect
 
-
+# %% ../nbs/18_owndata.ipynb #9a99554c
 def rect_calibration(rect: dict) -> dict:
     "The rectified calibration of `stereo_rectify`'s result, as written to calib.yaml (P1, P2, Q)."
     return rectified_calib(
         rect['f'], rect['baseline'], -float(rect['Q'][0, 3]), -float(rect['Q'][1, 3]), rect['doffs']
     )
 
-
+# %% ../nbs/18_owndata.ipynb #8a498a4f
 def derectified_pair(sample: dict, rot_left_deg=(0.0, 0.0, 0.0), rot_right_deg=(1.0, 0.0, 0.5)):
     "A rectified sample's views seen by rotated cameras: (left, right, stereo calibration)."
     H, W = sample['left'].shape[-2:]
@@ -1344,56 +1467,61 @@ def rectify_files(left, right, calib, out, alpha: float = 0.0) -> dict:
         'baseline': rect['baseline'],
     }
 
-
+# %% ../nbs/18_owndata.ipynb #d7d87c92
 def _dy(c: dict) -> str:
+    "One check's offsets as text."
     return (
         'too few matches'
         if c['median_dy'] is None
         else f"median |dy| {c['median_dy']:.2f} px, p90 {c['p90_dy']:.2f} px"
     )
 
+# %% ../nbs/18_owndata.ipynb #40674f84
+def _rectify_parser() -> argparse.ArgumentParser:
+    "The options of `bsdual rectify`."
+    p = argparse.ArgumentParser(
+        prog='bsdual rectify',
+        description='Rectify stereo pairs with an OpenCV '
+        'stereo calibration (K1, D1, K2, D2, R, T; YAML, XML or JSON).',
+    )
+    p.add_argument('left', help='left image, or a folder of left images')
+    p.add_argument('right', help='right image or folder (same names)')
+    p.add_argument('--calib', required=True, help='stereo calibration file (K1, D1, K2, D2, R, T)')
+    p.add_argument(
+        '--out', required=True, help='output folder: left/, right/, calib.yaml (rectified)'
+    )
+    p.add_argument(
+        '--alpha',
+        type=float,
+        default=0.0,
+        help='cv2.stereoRectify alpha: 0 = only valid pixels, 1 = all pixels [default 0]',
+    )
+    return p
+
+# %% ../nbs/18_owndata.ipynb #2798f2ed
+def _rectify(argv) -> int:
+    "Body of `bsdual rectify`."
+    a = _rectify_parser().parse_args(argv)
+    r = rectify_files(a.left, a.right, a.calib, a.out, a.alpha)
+    for c in r['checks']:
+        print(f"{c['name']}: before: {_dy(c['before'])}; after: {_dy(c['after'])}")
+    print(
+        f"wrote {r['pairs']} pair(s) to {a.out}/left, {a.out}/right and {r['calib']} "
+        f"(f {r['f']:.2f} px, baseline {r['baseline']:.4g})"
+    )
+    return 0
+
 
 def rectify_main(argv=None) -> int:
     "`bsdual rectify LEFT RIGHT --calib CALIB --out DIR [--alpha A]`."
-
-    def body(argv):
-        p = argparse.ArgumentParser(
-            prog='bsdual rectify',
-            description='Rectify stereo pairs with an OpenCV '
-            'stereo calibration (K1, D1, K2, D2, R, T; YAML, XML or JSON).',
-        )
-        p.add_argument('left', help='left image, or a folder of left images')
-        p.add_argument('right', help='right image or folder (same names)')
-        p.add_argument(
-            '--calib', required=True, help='stereo calibration file (K1, D1, K2, D2, R, T)'
-        )
-        p.add_argument(
-            '--out', required=True, help='output folder: left/, right/, calib.yaml (rectified)'
-        )
-        p.add_argument(
-            '--alpha',
-            type=float,
-            default=0.0,
-            help='cv2.stereoRectify alpha: 0 = only valid pixels, 1 = all pixels [default 0]',
-        )
-        a = p.parse_args(argv)
-        r = rectify_files(a.left, a.right, a.calib, a.out, a.alpha)
-        for c in r['checks']:
-            print(f"{c['name']}: before: {_dy(c['before'])}; after: {_dy(c['after'])}")
-        print(
-            f"wrote {r['pairs']} pair(s) to {a.out}/left, {a.out}/right and {r['calib']} "
-            f"(f {r['f']:.2f} px, baseline {r['baseline']:.4g})"
-        )
-        return 0
-
-    return _cli(body, argv, 'bsdual rectify')
+    return _cli(_rectify, argv, 'bsdual rectify')
 
 # %% ../nbs/18_owndata.ipynb #d36f983d
 def right_disparity(P, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
     "The right view's disparity [H,W]: the prediction on the mirrored, swapped pair, mirrored back."
     return P.predict(right.flip(-1), left.flip(-1))['disp'].flip(-1)
 
-
+# %% ../nbs/18_owndata.ipynb #5e2186d9
 def lr_consistency(dl: torch.Tensor, dr: torch.Tensor, tol: float = 1.0) -> tuple[float, float]:
     "(share consistent, mean |D_L(x) - D_R(x - D_L(x))|) over pixels whose match is inside."
     w, inside = warp_right_to_left(dr[None].float(), dl.float())  # D_R sampled at x - D_L
@@ -1402,7 +1530,7 @@ def lr_consistency(dl: torch.Tensor, dr: torch.Tensor, tol: float = 1.0) -> tupl
         return float('nan'), float('nan')
     return float((diff <= tol).float().mean()), float(diff.mean())
 
-
+# %% ../nbs/18_owndata.ipynb #4d5d30d4
 def photometric_error(left: torch.Tensor, right: torch.Tensor, dl: torch.Tensor) -> float:
     "Mean |left - right warped by D_L| (0-255 grey levels) over inside, non-reflective pixels."
     w, inside = warp_right_to_left(right.float(), dl.float())
@@ -1411,7 +1539,7 @@ def photometric_error(left: torch.Tensor, right: torch.Tensor, dl: torch.Tensor)
         return float('nan')
     return float((left.float() - w).abs().mean(0)[keep].mean() * 255)
 
-
+# %% ../nbs/18_owndata.ipynb #b5266be8
 @torch.no_grad()
 def label_free_signals(P, dataset, limit: int | None = None) -> dict:
     "Means over a dataset of the signals that need no ground truth (+ EPE, >3 px when it has GT)."
@@ -1437,7 +1565,7 @@ def label_free_signals(P, dataset, limit: int | None = None) -> dict:
             acc.setdefault(k, []).append(v)
     return {k: float(np.nanmean(v)) for k, v in acc.items()} | {'n': n}
 
-
+# %% ../nbs/18_owndata.ipynb #c87f9a04
 SIGNALS = {
     'mean_conf': ('mean confidence', 'higher'),
     'lr_consistent_pct': ('left-right consistent (%)', 'higher'),
@@ -1470,53 +1598,49 @@ def guess_kind(path) -> str:
         return 'video'
     raise DatasetError(f'{p}: neither a folder with left/ and right/ nor a video')
 
-
-def adapt(
-    out,
-    unlabelled,
-    checkpoint=None,
-    model: str | None = None,
-    registry=None,
-    unlabelled_data: str = 'auto',
-    labelled_data: str = 'synthetic',
-    labelled_root=None,
-    epochs: int = 1,
-    holdout: int = 5,
-    layout: str = 'auto',
-    right=None,
-    stride: int = 1,
-    scale: float = 1.0,
-    calib=None,
-    overrides: dict | None = None,
-    device=None,
-    resume: bool = False,
-    progress: bool = True,
-    limit: int | None = None,
-) -> dict:
-    "Semi-supervised adaptation of a dual model to unlabelled pairs/video; a before/after report."
-    from bsdual.train import train, TrainSetupError
-
-    out = Path(out)
+# %% ../nbs/18_owndata.ipynb #8ba8816e
+def _adapt_kind(unlabelled, unlabelled_data: str) -> str:
+    "'folder' or 'video': `unlabelled_data`, or guessed from the path when it is 'auto'."
     kind = guess_kind(unlabelled) if unlabelled_data == 'auto' else unlabelled_data
     if kind not in ('folder', 'video'):
         raise DatasetError(f"unlabelled_data {unlabelled_data!r}: 'folder', 'video' or 'auto'")
+    return kind
+
+# %% ../nbs/18_owndata.ipynb #f5b11ce3
+def _check_adapt_out(out: Path, resume: bool) -> None:
+    "A TrainSetupError when OUT already holds a run and `resume` is not set."
+    from bsdual.train import TrainSetupError
+
     if not resume and ((out / 'log.jsonl').exists() or (out / 'checkpoints' / 'last.pt').exists()):
         raise TrainSetupError(
             f'--out {out}: already holds a run; pass --resume to continue it, '
             'or choose a new folder'
         )
+
+# %% ../nbs/18_owndata.ipynb #32f50d58
+def _adapt_init(checkpoint, model: str | None, registry) -> tuple[Path, Config]:
+    "(file, config) of the dual checkpoint to adapt: `checkpoint`, else the registered `model`."
     init = Path(checkpoint) if checkpoint is not None else model_path(model, registry)
     ck, ck_cfg = load_checkpoint(init)
     if ck['kind'] != 'dual':
         raise CheckpointError(
             f"{init}: adaptation needs a dual checkpoint (two branches), got {ck['kind']!r}"
         )
-    cfg = ck_cfg.replace(semi_epochs=int(epochs), val_every=int(epochs), **(overrides or {}))
+    return init, ck_cfg
+
+# %% ../nbs/18_owndata.ipynb #915b1907
+def _adapt_kw(kind: str, holdout, scale, calib, layout, stride, right) -> dict:
+    "The keyword arguments of the unlabelled dataset of kind 'folder' or 'video'."
     kw = {'holdout': int(holdout), 'scale': float(scale)}
     if calib is not None:
         kw['calib'] = str(calib)
     if kind == 'video':
         kw.update(layout=layout, stride=int(stride), **({'right': str(right)} if right else {}))
+    return kw
+
+# %% ../nbs/18_owndata.ipynb #1bf9dd3a
+def _heldout(kind: str, unlabelled, holdout, kw: dict) -> tuple:
+    "(held-out pairs, the same with ground truth where there is some) of the unlabelled data."
     from bsdual.datasets import get_dataset
 
     try:
@@ -1534,28 +1658,20 @@ def adapt(
         )
     except DatasetError:
         held_gt = held  # no disp/: signals only
-    dev = device or ('cuda' if torch.cuda.is_available() else 'cpu')
-    t0 = time.time()
-    before = label_free_signals(Predictor.from_checkpoint(init, device=dev, precision=cfg.precision),
-                                held_gt, limit)
-    res = train(
-        cfg,
-        out,
-        data=labelled_data,
-        root=labelled_root,
-        unlabelled_data=kind,
-        unlabelled_root=str(unlabelled),
-        unlabelled_kw={**kw, 'check': False},
-        stages=('semi',),
-        init=str(init),
-        resume=resume,
-        device=device,
-        progress=progress,
-    )
-    after = label_free_signals(
-        Predictor.from_checkpoint(res['model'], device=dev, precision=cfg.precision), held_gt, limit
-    )
-    rep = {
+    return held, held_gt
+
+# %% ../nbs/18_owndata.ipynb #243e802d
+def _signals(checkpoint, device, precision, dataset, limit) -> dict:
+    "`label_free_signals` of a checkpoint (loaded on `device` at `precision`) on a dataset."
+    P = Predictor.from_checkpoint(checkpoint, device=device, precision=precision)
+    return label_free_signals(P, dataset, limit)
+
+# %% ../nbs/18_owndata.ipynb #068d348d
+def _adapt_report(
+    init, res, unlabelled, kind, kw, labelled_data, labelled_root, epochs, held, before, after, t0
+) -> dict:
+    "The adaptation's report (adapt_report.json), `t0` the time it started."
+    return {
         'init': str(init),
         'model': str(res['model']),
         'unlabelled': str(unlabelled),
@@ -1571,24 +1687,55 @@ def adapt(
         'wall_time_s': round(time.time() - t0, 1),
         'signals': {k: f'{lab} ({better} is better)' for k, (lab, better) in SIGNALS.items()},
     }
+
+# %% ../nbs/18_owndata.ipynb #213fdbec
+def _write_adapt_report(out: Path, rep: dict, init: Path, unlabelled, epochs) -> None:
+    "Write OUT/adapt_report.json and OUT/adapt_report.md."
     _write_json(out / 'adapt_report.json', rep)
     (out / 'adapt_report.md').write_text(
         f'# Adaptation of {init.name} to {unlabelled}\n\n'
         f'{len(rep["heldout"])} held-out pairs, {epochs} epoch(s) of the semi stage.\n\n'
-        + report_table(before, after)
+        + report_table(rep['before'], rep['after'])
         + '\n'
     )
+
+# %% ../nbs/18_owndata.ipynb #54c7fa85
+def adapt(
+    out, unlabelled, checkpoint=None, model: str | None = None, registry=None,
+    unlabelled_data: str = 'auto', labelled_data: str = 'synthetic', labelled_root=None,
+    epochs: int = 1, holdout: int = 5, layout: str = 'auto', right=None, stride: int = 1,
+    scale: float = 1.0, calib=None, overrides: dict | None = None, device=None,
+    resume: bool = False, progress: bool = True, limit: int | None = None,
+) -> dict:
+    "Semi-supervised adaptation of a dual model to unlabelled pairs/video; a before/after report."
+    from bsdual.train import train
+
+    out = Path(out)
+    kind = _adapt_kind(unlabelled, unlabelled_data)
+    _check_adapt_out(out, resume)
+    init, ck_cfg = _adapt_init(checkpoint, model, registry)
+    cfg = ck_cfg.replace(semi_epochs=int(epochs), val_every=int(epochs), **(overrides or {}))
+    kw = _adapt_kw(kind, holdout, scale, calib, layout, stride, right)
+    held, held_gt = _heldout(kind, unlabelled, holdout, kw)
+    dev = device or ('cuda' if torch.cuda.is_available() else 'cpu')
+    t0 = time.time()
+    before = _signals(init, dev, cfg.precision, held_gt, limit)
+    res = train(
+        cfg, out, data=labelled_data, root=labelled_root, unlabelled_data=kind,
+        unlabelled_root=str(unlabelled), unlabelled_kw={**kw, 'check': False}, stages=('semi',),
+        init=str(init), resume=resume, device=device, progress=progress,
+    )
+    after = _signals(res['model'], dev, cfg.precision, held_gt, limit)
+    rep = _adapt_report(
+        init, res, unlabelled, kind, kw, labelled_data, labelled_root, epochs, held, before, after,
+        t0,
+    )
+    _write_adapt_report(out, rep, init, unlabelled, epochs)
     return rep
 
-# %% ../nbs/18_owndata.ipynb #8ba8816e
-def adapt_parser() -> argparse.ArgumentParser:
-    "The options of `bsdual adapt`."
-    p = argparse.ArgumentParser(
-        prog='bsdual adapt',
-        description='Label-free adaptation: the semi-supervised stage '
-        '(APS + ACS) on your unlabelled pairs or video, from a trained dual model, with a '
-        'before/after report on held-out pairs (OUT/adapt_report.md).',
-    )
+# %% ../nbs/18_owndata.ipynb #54ca960a
+def _adapt_source_args(p: argparse.ArgumentParser) -> None:
+    "The options of `bsdual adapt` that name the data, the run folder and the starting model."
     p.add_argument(
         '--unlabelled',
         required=True,
@@ -1611,6 +1758,10 @@ def adapt_parser() -> argparse.ArgumentParser:
         help=f'registry folder [default: ${MODELS_ENV} or bsdual/models/]',
     )
     p.add_argument('--unlabelled-data', default='auto', choices=('auto', 'folder', 'video'))
+
+# %% ../nbs/18_owndata.ipynb #28c45347
+def _adapt_data_args(p: argparse.ArgumentParser) -> None:
+    "The options of `bsdual adapt` on the epochs and on how the two datasets are read."
     p.add_argument(
         '--epochs',
         type=int,
@@ -1635,6 +1786,10 @@ def adapt_parser() -> argparse.ArgumentParser:
     p.add_argument(
         '--labelled-root', default=None, help='root of --labelled-data (not for synthetic)'
     )
+
+# %% ../nbs/18_owndata.ipynb #0f6214d0
+def _adapt_run_args(p: argparse.ArgumentParser) -> None:
+    "The options of `bsdual adapt` on the run: overrides, report size, device, precision, resume."
     p.add_argument(
         '--set',
         action='append',
@@ -1652,9 +1807,22 @@ def adapt_parser() -> argparse.ArgumentParser:
     )
     p.add_argument('--resume', action='store_true')
     p.add_argument('--no-progress', action='store_true')
+
+# %% ../nbs/18_owndata.ipynb #8d786e11
+def adapt_parser() -> argparse.ArgumentParser:
+    "The options of `bsdual adapt`."
+    p = argparse.ArgumentParser(
+        prog='bsdual adapt',
+        description='Label-free adaptation: the semi-supervised stage '
+        '(APS + ACS) on your unlabelled pairs or video, from a trained dual model, with a '
+        'before/after report on held-out pairs (OUT/adapt_report.md).',
+    )
+    _adapt_source_args(p)
+    _adapt_data_args(p)
+    _adapt_run_args(p)
     return p
 
-
+# %% ../nbs/18_owndata.ipynb #f01aec9f
 def _overrides(items) -> dict:
     "--set KEY=VALUE pairs, values parsed by the config's types."
     out = {}
@@ -1665,44 +1833,45 @@ def _overrides(items) -> dict:
         out[k.strip()] = parse_value(k.strip(), v.strip(), '--set')
     return out
 
+# %% ../nbs/18_owndata.ipynb #da678683
+def _adapt(argv) -> int:
+    "Body of `bsdual adapt`."
+    a = adapt_parser().parse_args(argv)
+    if a.checkpoint and a.model:
+        raise ValueError('give --checkpoint or --model, not both')
+    rep = adapt(
+        a.out,
+        a.unlabelled,
+        a.checkpoint,
+        a.model,
+        a.registry,
+        a.unlabelled_data,
+        a.labelled_data,
+        a.labelled_root,
+        a.epochs,
+        a.holdout,
+        a.layout,
+        a.right,
+        a.stride,
+        a.scale,
+        a.calib,
+        {**_overrides(a.set), **({'precision': a.precision} if a.precision else {})},
+        a.device,
+        a.resume,
+        not a.no_progress,
+        a.limit,
+    )
+    print(report_table(rep['before'], rep['after']))
+    print(f"wrote {rep['model']} and {Path(a.out) / 'adapt_report.md'}")
+    return 0
 
+# %% ../nbs/18_owndata.ipynb #6b43353a
 def adapt_main(argv=None) -> int:
     "`bsdual adapt --unlabelled DIR_OR_VIDEO --out OUT [...]`."
-
-    def body(argv):
-        a = adapt_parser().parse_args(argv)
-        if a.checkpoint and a.model:
-            raise ValueError('give --checkpoint or --model, not both')
-        rep = adapt(
-            a.out,
-            a.unlabelled,
-            a.checkpoint,
-            a.model,
-            a.registry,
-            a.unlabelled_data,
-            a.labelled_data,
-            a.labelled_root,
-            a.epochs,
-            a.holdout,
-            a.layout,
-            a.right,
-            a.stride,
-            a.scale,
-            a.calib,
-            {**_overrides(a.set), **({'precision': a.precision} if a.precision else {})},
-            a.device,
-            a.resume,
-            not a.no_progress,
-            a.limit,
-        )
-        print(report_table(rep['before'], rep['after']))
-        print(f"wrote {rep['model']} and {Path(a.out) / 'adapt_report.md'}")
-        return 0
-
     from bsdual.train import TrainSetupError, NonFiniteLossError
 
     try:
-        return _cli(body, argv, 'bsdual adapt')
+        return _cli(_adapt, argv, 'bsdual adapt')
     except TrainSetupError as e:
         print(f'bsdual adapt: error: {e}', file=sys.stderr)
         return 2

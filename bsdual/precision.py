@@ -16,9 +16,6 @@ __all__ = ['cpu_bf16_support', 'cpu_has_bf16', 'PrecisionError', 'Precision', 'r
            'cpu_bf16_autocast']
 
 # %% ../nbs/91_precision.ipynb #faebc1bf
-_DTYPES = {'bf16': torch.bfloat16, 'fp16': torch.float16}
-_LOW = (torch.bfloat16, torch.float16)
-
 def _cpuinfo_flags(path='/proc/cpuinfo') -> set[str]:
     "The CPU feature flags in /proc/cpuinfo (x86 'flags', ARM 'Features'); empty without the file."
     try: text = Path(path).read_text()
@@ -28,6 +25,7 @@ def _cpuinfo_flags(path='/proc/cpuinfo') -> set[str]:
         if key.strip() in ('flags', 'Features'): return set(val.split())
     return set()
 
+# %% ../nbs/91_precision.ipynb #fbb408e1
 @functools.lru_cache(maxsize=None)
 def cpu_bf16_support() -> dict:
     "Which bfloat16 matrix instructions this CPU has: {'amx_bf16', 'avx512_bf16', 'source'}."
@@ -42,6 +40,7 @@ def cpu_bf16_support() -> dict:
         return {'amx_bf16': False, 'avx512_bf16': False, 'source': 'not detectable'}
     return {'amx_bf16': bool(amx()), 'avx512_bf16': bool(avx()), 'source': 'torch.cpu (cpuinfo)'}
 
+# %% ../nbs/91_precision.ipynb #34229fac
 def cpu_has_bf16() -> bool:
     "True where bfloat16 runs natively: AMX-BF16 or AVX512-BF16, and oneDNN in this torch build."
     s = cpu_bf16_support()
@@ -50,6 +49,9 @@ def cpu_has_bf16() -> bool:
 # %% ../nbs/91_precision.ipynb #4d1ff983
 class PrecisionError(ConfigError):
     "A precision this device cannot run (or an unknown name)."
+
+# %% ../nbs/91_precision.ipynb #76081acb
+_DTYPES = {'bf16': torch.bfloat16, 'fp16': torch.float16}
 
 @dataclass(frozen=True)
 class Precision:
@@ -84,11 +86,7 @@ class Precision:
 
     def __str__(self): return f'{self.name} on {self.device_type} ({self.why})'
 
-# %% ../nbs/91_precision.ipynb #76081acb
-def _device_type(device) -> str:
-    "'cpu', 'cuda', ... from a device, a device string or None (the CPU)."
-    return torch.device(device).type if device is not None else 'cpu'
-
+# %% ../nbs/91_precision.ipynb #d234c52f
 def _cpu(req: str, emulate: bool, P) -> Precision:
     "The CPU rows of the table."
     s = cpu_bf16_support()
@@ -104,6 +102,11 @@ def _cpu(req: str, emulate: bool, P) -> Precision:
                                  'emulated and slower than float32; use --precision fp32 or auto')
         return P('bf16', f'emulated bfloat16: CPU has {found}')
     return P('bf16', f'CPU has {found}; 3D convolutions shallower than their kernel in float32')
+
+# %% ../nbs/91_precision.ipynb #f5228b2f
+def _device_type(device) -> str:
+    "'cpu', 'cuda', ... from a device, a device string or None (the CPU)."
+    return torch.device(device).type if device is not None else 'cpu'
 
 def resolve_precision(precision='auto', device=None, dtype=torch.float32, cfg=None,
                       emulate: bool = False) -> Precision:
@@ -123,7 +126,8 @@ def resolve_precision(precision='auto', device=None, dtype=torch.float32, cfg=No
         return P('fp32', f'arch={arch}: its float32 parts have not been measured and chosen')
     if dev == 'cuda':
         bf = torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-        if req == 'auto': return P('bf16', 'CUDA, bfloat16') if bf else P('fp16', 'CUDA, no bfloat16')
+        if req == 'auto':
+            return P('bf16', 'CUDA, bfloat16') if bf else P('fp16', 'CUDA, no bfloat16')
         if req == 'bf16' and not bf:
             raise PrecisionError('--precision bf16: this GPU has no bfloat16; use fp16 or auto')
         return P(req, f'{req} requested on CUDA')
@@ -148,14 +152,19 @@ def autocast_dtype(device_type: str):
         if device_type == 'cpu': return torch.get_autocast_cpu_dtype()
         return torch.get_autocast_gpu_dtype()
 
+# %% ../nbs/91_precision.ipynb #030374a2
 def float32_region(device_type: str = 'cpu'):
     "Context: autocast off on `device_type` (the parts kept in float32)."
     return torch.autocast(device_type, enabled=False)
+
+# %% ../nbs/91_precision.ipynb #cb2b7110
+_LOW = (torch.bfloat16, torch.float16)
 
 def to_float32(t):
     "A bfloat16 / float16 tensor as float32; anything else (float64, ints, None...) unchanged."
     return t.float() if torch.is_tensor(t) and t.dtype in _LOW else t
 
+# %% ../nbs/91_precision.ipynb #a4381ac6
 def keep_float32(fn):
     "Decorator: under autocast, `fn` runs with autocast off and its bf16/fp16 tensors in float32."
     @functools.wraps(fn)
@@ -171,6 +180,7 @@ def shallow_conv3d(x, w) -> bool:
     "True for a 3D convolution (input x, weight w) whose input is shallower than its kernel."
     return x.dim() == 5 and w.dim() == 5 and x.shape[2] < w.shape[2]
 
+# %% ../nbs/91_precision.ipynb #142d3fb3
 def _routed(func, args, kwargs) -> bool:
     "Whether this call is a bf16-autocast CPU conv3d with a weight gradient on a shallow input."
     if func is not torch.nn.functional.conv3d: return False
@@ -179,6 +189,7 @@ def _routed(func, args, kwargs) -> bool:
     return (x.device.type == 'cpu' and torch.is_grad_enabled() and w.requires_grad
             and autocast_dtype('cpu') == torch.bfloat16 and shallow_conv3d(x, w))
 
+# %% ../nbs/91_precision.ipynb #3ee0bdbc
 class ShallowConv3dFloat32(torch.overrides.TorchFunctionMode):
     "Under CPU bf16 autocast: 3D convolutions of inputs shallower than the kernel run in float32."
     routed = 0                                       # how many calls were routed (for the tests)
@@ -190,6 +201,7 @@ class ShallowConv3dFloat32(torch.overrides.TorchFunctionMode):
         with float32_region('cpu'):                  # float32 forward, so float32 backward
             return func(*map(to_float32, args), **{k: to_float32(v) for k, v in kwargs.items()})
 
+# %% ../nbs/91_precision.ipynb #072f644b
 @contextlib.contextmanager
 def cpu_bf16_autocast():
     "bfloat16 autocast on the CPU, with shallow 3D convolutions in float32 (the oneDNN fault)."

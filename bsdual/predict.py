@@ -11,8 +11,9 @@ import numpy as np
 import torch
 from .config import Config, ConfigError, load_preset
 from .data import pad_to_multiple, unpad
-from .metrics import (disparity_metrics, summarize, format_table, table_columns, scared_depth_protocol,
-                            colorize_disparity, colorize_error, colorize_confidence, error_legend, disp_to_depth)
+from .metrics import (disparity_metrics, summarize, format_table, table_columns,
+                            scared_depth_protocol, colorize_disparity, colorize_error,
+                            colorize_confidence, error_legend, disp_to_depth)
 from .baselines import baseline, BASELINES
 from .reconstruct import point_cloud, write_ply, q_matrix
 from .datasets import read_image, write_kitti_disp, read_calib_txt, read_filestorage
@@ -29,38 +30,49 @@ __all__ = ['KINDS', 'ARCH_KEYS', 'IMAGE_EXTS', 'EVAL_SPLIT', 'CheckpointError', 
 class CheckpointError(ValueError):
     "A checkpoint file that cannot be used (missing, wrong format, other preset)."
 
+# %% ../nbs/14_predict.ipynb #3e228d25
 KINDS = ('dual', 'branch', 'denet')
-ARCH_KEYS = ('max_disp', 'stage_channels', 'stage_blocks', 'concat_channels', 'groups', 'channels_3d', 'n_unets',
-             'attention', 'attention_reduction', 'confnet_channels', 'confnet_input', 'cost_head',
-             'arch', 'input_mean', 'input_std')
-
-def _desc(cfg: Config) -> str:
-    "'tiny (S=48)'."
-    return f'{cfg.name} (S={cfg.max_disp})'
 
 def load_checkpoint(path) -> tuple[dict, Config]:
     "Read and check a bsdual checkpoint file: (the dict, its Config)."
     path = Path(path)
     ck = read_torch_file(path, CheckpointError)                # bsdual.engine (appendix 92)
-    if not (isinstance(ck, dict) and ck.get('format') == 'bsdual'):      # the authors' .ckpt (lesson 17)
+    if not (isinstance(ck, dict) and ck.get('format') == 'bsdual'):   # the authors' (lesson 17)
         from bsdual.config import convert_foreign
         ck = convert_foreign(ck, path) or ck
     if not isinstance(ck, dict) or ck.get('format') != 'bsdual':
-        raise CheckpointError(f"checkpoint {path}: not a bsdual checkpoint (expected a dict with format='bsdual', kind, config and model)")
-    if ck.get('kind') not in KINDS: raise CheckpointError(f'checkpoint {path}: unknown kind {ck.get("kind")!r} (expected one of {", ".join(KINDS)})')
-    if not isinstance(ck.get('model'), dict): raise CheckpointError(f"checkpoint {path}: has no 'model' state dict")
+        raise CheckpointError(f"checkpoint {path}: not a bsdual checkpoint (expected a dict with "
+                              "format='bsdual', kind, config and model)")
+    if ck.get('kind') not in KINDS:
+        raise CheckpointError(f'checkpoint {path}: unknown kind {ck.get("kind")!r} (expected one '
+                              f'of {", ".join(KINDS)})')
+    if not isinstance(ck.get('model'), dict):
+        raise CheckpointError(f"checkpoint {path}: has no 'model' state dict")
     try: cfg = Config.from_dict(ck['config'], f'checkpoint {path}')
-    except (ConfigError, TypeError, KeyError) as e: raise CheckpointError(f'checkpoint {path}: bad config: {e}') from None
+    except (ConfigError, TypeError, KeyError) as e:
+        raise CheckpointError(f'checkpoint {path}: bad config: {e}') from None
     return ck, cfg
+
+# %% ../nbs/14_predict.ipynb #d66683ef
+ARCH_KEYS = ('max_disp', 'stage_channels', 'stage_blocks', 'concat_channels', 'groups',
+             'channels_3d', 'n_unets', 'attention', 'attention_reduction', 'confnet_channels',
+             'confnet_input', 'cost_head', 'arch', 'input_mean', 'input_std')
+
+def _desc(cfg: Config) -> str:
+    "'tiny (S=48)'."
+    return f'{cfg.name} (S={cfg.max_disp})'
 
 def check_preset(path, ck_cfg: Config, cfg: Config):
     "Raise a CheckpointError when `cfg`'s architecture differs from the checkpoint's."
-    diff = [f'{k} {getattr(ck_cfg, k)} vs {getattr(cfg, k)}' for k in ARCH_KEYS if getattr(ck_cfg, k) != getattr(cfg, k)]
-    if diff: raise CheckpointError(f'checkpoint {path} was trained with preset {_desc(ck_cfg)}, not {_desc(cfg)}: differs in ' + ', '.join(diff))
+    diff = [f'{k} {getattr(ck_cfg, k)} vs {getattr(cfg, k)}' for k in ARCH_KEYS
+            if getattr(ck_cfg, k) != getattr(cfg, k)]
+    if diff: raise CheckpointError(f'checkpoint {path} was trained with preset {_desc(ck_cfg)}, '
+                                   f'not {_desc(cfg)}: differs in ' + ', '.join(diff))
 
+# %% ../nbs/14_predict.ipynb #0691bcf5
 def build_model(kind: str, cfg: Config) -> torch.nn.Module:
     "An untrained model of `kind` ('dual', 'branch', 'denet') for `cfg`."
-    if cfg.arch != 'bsdual':                                   # another architecture (bsdual.config.ARCHS)
+    if cfg.arch != 'bsdual':                          # another architecture (bsdual.config.ARCHS)
         from bsdual.config import arch_module
         return arch_module(cfg.arch).build_model(kind, cfg)
     if kind == 'dual':
@@ -74,22 +86,28 @@ def build_model(kind: str, cfg: Config) -> torch.nn.Module:
         return DEnet(cfg)
     raise ValueError(f'unknown model kind {kind!r} (expected one of {", ".join(KINDS)})')
 
+# %% ../nbs/14_predict.ipynb #1cd8333e
 def save_checkpoint(path, model, cfg: Config, kind: str = 'dual', **extra) -> Path:
-    "Write `model` as a bsdual checkpoint (the format `bsdual.train` writes; for tests and exports)."
+    ("Write `model` as a bsdual checkpoint (the format `bsdual.train` writes; for tests and "
+     "exports).")
     path = Path(path); path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({'format': 'bsdual', 'kind': kind, 'config': cfg.to_dict(), 'model': model.state_dict(), **extra}, path)
+    torch.save({'format': 'bsdual', 'kind': kind, 'config': cfg.to_dict(),
+                'model': model.state_dict(), **extra}, path)
     return path
 
 # %% ../nbs/14_predict.ipynb #a00c8c9f
 def default_device(device=None) -> torch.device:
     "`device`, or CUDA when available, else the CPU."
-    return torch.device(device) if device is not None else torch.device('cuda' if torch.cuda.is_available() else 'cpu')
+    return (torch.device(device) if device is not None
+            else torch.device('cuda' if torch.cuda.is_available() else 'cpu'))
 
+# %% ../nbs/14_predict.ipynb #7a2ecc91
 class Predictor:
     "Disparity, confidence and chosen branch of a trained bsdual model on stereo pairs of any size."
-    def __init__(self, model: torch.nn.Module, cfg: Config, kind: str = 'dual', device=None, name: str = 'bsdual',
-                 precision: str | None = None):
-        if kind not in KINDS: raise ValueError(f'unknown model kind {kind!r} (expected one of {", ".join(KINDS)})')
+    def __init__(self, model: torch.nn.Module, cfg: Config, kind: str = 'dual', device=None,
+                 name: str = 'bsdual', precision: str | None = None):
+        if kind not in KINDS:
+            raise ValueError(f'unknown model kind {kind!r} (expected one of {", ".join(KINDS)})')
         self.cfg, self.kind, self.name = cfg, kind, name
         self.device = default_device(device)
         from bsdual.fast import use_fast, retain_heap         # appendix 90: `fast` and `cpu_heap`
@@ -103,88 +121,116 @@ class Predictor:
     @classmethod
     def from_checkpoint(cls, path, device=None, cfg: Config | None = None,
                         precision: str | None = None) -> 'Predictor':
-        "Load a checkpoint of any kind (weights_only); `cfg`, if given, must have the same architecture."
+        ("Load a checkpoint of any kind (weights_only); `cfg`, if given, must have the same "
+         "architecture.")
         ck, ck_cfg = load_checkpoint(path)
         if cfg is not None: check_preset(path, ck_cfg, cfg)
         model = build_model(ck['kind'], ck_cfg)
         try: model.load_state_dict(ck['model'])
         except RuntimeError as e:
             lines = [l.strip() for l in str(e).splitlines()[1:] if l.strip()]
-            raise CheckpointError(f"checkpoint {path}: its weights do not fit a {ck['kind']} model of preset {_desc(ck_cfg)} "
-                                  f"(trained with another preset or code version?): {len(lines)} problem(s), first: {lines[0][:300] if lines else e}") from None
+            raise CheckpointError(
+                f"checkpoint {path}: its weights do not fit a {ck['kind']} model of preset "
+                f"{_desc(ck_cfg)} (trained with another preset or code version?): "
+                f"{len(lines)} problem(s), first: {lines[0][:300] if lines else e}") from None
         return cls(model, ck_cfg, ck['kind'], device, name=Path(path).stem, precision=precision)
 
-    @torch.no_grad()
-    def predict(self, left, right) -> dict:
-        "left/right [3,H,W] or [B,3,H,W] in [0,1] -> {'disp', 'conf', 'branch'} (CPU tensors)."
-        left, right = torch.as_tensor(left), torch.as_tensor(right)
-        if left.shape != right.shape: raise ValueError(f'left and right differ in size: {tuple(left.shape)} vs {tuple(right.shape)}')
-        if left.dim() not in (3, 4) or left.shape[-3] != 3: raise ValueError(f'expected [3,H,W] or [B,3,H,W] images, got {tuple(left.shape)}')
-        squeeze = left.dim() == 3
-        l = (left[None] if squeeze else left).float().to(self.device)
-        r = (right[None] if squeeze else right).float().to(self.device)
-        with self.precision.autocast():
-            if self.kind in ('dual', 'branch'):
-                from bsdual.dual import predict_pair
-                if self.cfg.arch != 'bsdual':                      # that architecture's own test protocol
-                    from bsdual.config import arch_module
-                    predict_pair = arch_module(self.cfg.arch).predict_pair
-                branches = self.model.branches if self.kind == 'dual' else (self.model,)
-                o = predict_pair(branches, l, r)
-                out = {'disp': o['disp'], 'conf': o['conf'], 'branch': o['branch']}
-            else:
-                lp, pads = pad_to_multiple(l, 16); rp, _ = pad_to_multiple(r, 16)
-                out = {'disp': unpad(self.model(lp, rp)[-1]['D'], pads), 'conf': None, 'branch': torch.zeros(len(l), dtype=torch.long)}
-        out = {k: (None if v is None else v.detach().float().cpu() if k != 'branch' else v.cpu()) for k, v in out.items()}
-        return {k: (v[0] if squeeze and v is not None else v) for k, v in out.items()}
+# %% ../nbs/14_predict.ipynb #9af09218
+@torch.no_grad()
+def _predictor_predict(self: Predictor, left, right) -> dict:
+    "left/right [3,H,W] or [B,3,H,W] in [0,1] -> {'disp', 'conf', 'branch'} (CPU tensors)."
+    left, right = torch.as_tensor(left), torch.as_tensor(right)
+    if left.shape != right.shape:
+        raise ValueError(f'left and right differ in size: {tuple(left.shape)} vs '
+                         f'{tuple(right.shape)}')
+    if left.dim() not in (3, 4) or left.shape[-3] != 3:
+        raise ValueError(f'expected [3,H,W] or [B,3,H,W] images, got {tuple(left.shape)}')
+    squeeze = left.dim() == 3
+    l = (left[None] if squeeze else left).float().to(self.device)
+    r = (right[None] if squeeze else right).float().to(self.device)
+    with self.precision.autocast():
+        if self.kind in ('dual', 'branch'):
+            from bsdual.dual import predict_pair
+            if self.cfg.arch != 'bsdual':               # that architecture's own test protocol
+                from bsdual.config import arch_module
+                predict_pair = arch_module(self.cfg.arch).predict_pair
+            branches = self.model.branches if self.kind == 'dual' else (self.model,)
+            o = predict_pair(branches, l, r)
+            out = {'disp': o['disp'], 'conf': o['conf'], 'branch': o['branch']}
+        else:
+            lp, pads = pad_to_multiple(l, 16); rp, _ = pad_to_multiple(r, 16)
+            out = {'disp': unpad(self.model(lp, rp)[-1]['D'], pads), 'conf': None,
+                   'branch': torch.zeros(len(l), dtype=torch.long)}
+    out = {k: (None if v is None else v.detach().float().cpu() if k != 'branch' else v.cpu())
+           for k, v in out.items()}
+    return {k: (v[0] if squeeze and v is not None else v) for k, v in out.items()}
 
-    def __call__(self, left, right) -> np.ndarray:
-        "The baselines' interface: one pair -> float32 numpy disparity [H,W]."
-        return self.predict(left, right)['disp'].numpy().astype(np.float32)
+Predictor.predict = _predictor_predict
 
-    def compute(self, left: np.ndarray, right: np.ndarray, bgr: bool = True) -> np.ndarray:
-        "OpenCV style: uint8 HxWx3 images (BGR as from cv2.imread unless bgr=False; or HxW grey) -> float32 disparity [H,W]."
-        return self(image_to_tensor(left, bgr), image_to_tensor(right, bgr))
+# %% ../nbs/14_predict.ipynb #53933250
+def _predictor_call(self: Predictor, left, right) -> np.ndarray:
+    "The baselines' interface: one pair -> float32 numpy disparity [H,W]."
+    return self.predict(left, right)['disp'].numpy().astype(np.float32)
 
-    def predict_folder(self, left_dir, right_dir, progress: bool = True):
-        "Yield (name, left tensor, result) for the pairs of same-named files in two folders (with a tqdm bar)."
-        from tqdm.auto import tqdm
-        pairs = folder_pairs(left_dir, right_dir)
-        for name, lp, rp in tqdm(pairs, desc='predict', disable=not progress, unit='pair'):
-            l, r = load_pair(lp, rp)
-            yield name, l, self.predict(l, r)
+def _predictor_compute(self: Predictor, left: np.ndarray, right: np.ndarray,
+                       bgr: bool = True) -> np.ndarray:
+    ("OpenCV style: uint8 HxWx3 images (BGR as from cv2.imread unless bgr=False; or HxW grey) "
+     "-> float32 disparity [H,W].")
+    return self(image_to_tensor(left, bgr), image_to_tensor(right, bgr))
+
+Predictor.__call__, Predictor.compute = _predictor_call, _predictor_compute
+
+# %% ../nbs/14_predict.ipynb #61dc4e6a
+def _predictor_folder(self: Predictor, left_dir, right_dir, progress: bool = True):
+    ("Yield (name, left tensor, result) for the pairs of same-named files in two folders (with a "
+     "tqdm bar).")
+    from tqdm.auto import tqdm
+    pairs = folder_pairs(left_dir, right_dir)
+    for name, lp, rp in tqdm(pairs, desc='predict', disable=not progress, unit='pair'):
+        l, r = load_pair(lp, rp)
+        yield name, l, self.predict(l, r)
+
+Predictor.predict_folder = _predictor_folder
 
 # %% ../nbs/14_predict.ipynb #e8bebd66
 def _pretrained(cls, name: str | None = None, device=None, registry=None,
                 cfg: Config | None = None, precision: str | None = None) -> 'Predictor':
     "A registered model (default: the registry's default model), its SHA-256 checked first."
     from bsdual.owndata import model_path
-    return cls.from_checkpoint(model_path(name, registry), device=device, cfg=cfg, precision=precision)
+    return cls.from_checkpoint(model_path(name, registry), device=device, cfg=cfg,
+                               precision=precision)
 
 Predictor.pretrained = classmethod(_pretrained)
 
 # %% ../nbs/14_predict.ipynb #9d8bed54
-IMAGE_EXTS = ('.png', '.jpg', '.jpeg', '.bmp', '.tif', '.tiff', '.ppm', '.pgm')
-
 def image_to_tensor(img: np.ndarray, bgr: bool = True) -> torch.Tensor:
-    "uint8 HxWx3 (BGR if `bgr`) / HxW grey / float in [0,1] numpy image -> float32 tensor [3,H,W] RGB in [0,1]."
+    ("uint8 HxWx3 (BGR if `bgr`) / HxW grey / float in [0,1] numpy image -> float32 tensor "
+     "[3,H,W] RGB in [0,1].")
     a = np.asarray(img)
     if a.ndim == 2: a = np.repeat(a[..., None], 3, -1)
-    if a.ndim != 3 or a.shape[2] not in (3, 4): raise ValueError(f'expected an HxWx3 or HxW image, got shape {a.shape}')
+    if a.ndim != 3 or a.shape[2] not in (3, 4):
+        raise ValueError(f'expected an HxWx3 or HxW image, got shape {a.shape}')
     a = a[..., :3][..., ::-1] if bgr else a[..., :3]
-    a = a.astype(np.float32) / 255.0 if a.dtype == np.uint8 else (a.astype(np.float32) / 65535.0 if a.dtype == np.uint16 else a.astype(np.float32))
+    a = (a.astype(np.float32) / 255.0 if a.dtype == np.uint8 else
+         (a.astype(np.float32) / 65535.0 if a.dtype == np.uint16 else a.astype(np.float32)))
     return torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1)))
 
+# %% ../nbs/14_predict.ipynb #2617a840
 def load_image(path) -> torch.Tensor:
-    "Read an image file as a float32 tensor [3,H,W] RGB in [0,1] (bsdual.datasets.read_image; clear errors)."
+    ("Read an image file as a float32 tensor [3,H,W] RGB in [0,1] (bsdual.datasets.read_image; "
+     "clear errors).")
     return read_image(path)
 
 def load_pair(left_path, right_path):
     "Both images of a pair, checked to have the same size."
     l, r = load_image(left_path), load_image(right_path)
     if l.shape != r.shape:
-        raise ValueError(f'size mismatch: left {left_path} is {l.shape[2]}x{l.shape[1]} but right {right_path} is {r.shape[2]}x{r.shape[1]}')
+        raise ValueError(f'size mismatch: left {left_path} is {l.shape[2]}x{l.shape[1]} but '
+                         f'right {right_path} is {r.shape[2]}x{r.shape[1]}')
     return l, r
+
+# %% ../nbs/14_predict.ipynb #d1d8b630
+IMAGE_EXTS = ('.png', '.jpg', '.jpeg', '.bmp', '.tif', '.tiff', '.ppm', '.pgm')
 
 def folder_pairs(left_dir, right_dir) -> list:
     "[(name, left_path, right_path)] for the image files with the same name in both folders."
@@ -195,102 +241,159 @@ def folder_pairs(left_dir, right_dir) -> list:
     rs = {p.name: p for p in sorted(rd.iterdir()) if p.suffix.lower() in IMAGE_EXTS}
     if not ls: raise FileNotFoundError(f'folder {ld}: no images ({", ".join(IMAGE_EXTS)})')
     missing = sorted(set(ls) - set(rs))
-    if missing: raise FileNotFoundError(f'folder {rd}: no right image for {", ".join(missing[:5])}{" ..." if len(missing) > 5 else ""}')
+    if missing:
+        raise FileNotFoundError(f'folder {rd}: no right image for {", ".join(missing[:5])}'
+                                f'{" ..." if len(missing) > 5 else ""}')
     return [(Path(n).stem, ls[n], rs[n]) for n in sorted(ls)]
 
-# %% ../nbs/14_predict.ipynb #45af250c
+# %% ../nbs/14_predict.ipynb #b32e0aeb
 def write_disp_png(path, disp) -> Path:
-    "Disparity [H,W] as a KITTI 16-bit PNG (value = round(256 d), 0 = invalid / NaN; clipped to 255.99 px)."
+    ("Disparity [H,W] as a KITTI 16-bit PNG (value = round(256 d), 0 = invalid / NaN; clipped to "
+     "255.99 px).")
     return write_kitti_disp(path, np.minimum(np.asarray(disp, np.float64), 65535 / 256))
 
+# %% ../nbs/14_predict.ipynb #73b7fe83
+def _save_geometry(out: Path, name: str, d, image, calib: dict, ply: bool) -> dict:
+    "NAME_depth.tiff and (with `ply`) NAME.ply of the disparity `d` under `calib`: {kind: path}."
+    import tifffile
+    files = {}
+    z = disp_to_depth(d, calib['f'], calib['baseline'], calib.get('doffs', 0.0)).astype(np.float32)
+    tifffile.imwrite(out / f'{name}_depth.tiff', z); files['depth'] = out / f'{name}_depth.tiff'
+    if ply:
+        h, w = d.shape
+        Q = calib.get('Q')
+        if Q is None:
+            Q = q_matrix(calib['f'], calib['baseline'], calib.get('cx', (w - 1) / 2),
+                         calib.get('cy', (h - 1) / 2), calib.get('doffs', 0.0))
+        files['ply'] = write_ply(out / f'{name}.ply', *point_cloud(d, image, Q=Q))
+    return files
+
+# %% ../nbs/14_predict.ipynb #4590af96
 def save_prediction(out_dir, name: str, result: dict, image=None, calib: dict | None = None,
                     max_disp: float | None = None, ply: bool = True) -> dict:
-    "Write NAME_disp.png (KITTI x256), NAME_disp_color.png, NAME_conf.png, and with `calib` NAME_depth.tiff + NAME.ply."
+    ("Write NAME_disp.png (KITTI x256), NAME_disp_color.png, NAME_conf.png, and with `calib` "
+     "NAME_depth.tiff + NAME.ply.")
     out = Path(out_dir); out.mkdir(parents=True, exist_ok=True)
     d = result['disp'].numpy() if hasattr(result['disp'], 'numpy') else np.asarray(result['disp'])
     files = {'disp': write_disp_png(out / f'{name}_disp.png', d)}
-    cv2.imwrite(str(out / f'{name}_disp_color.png'), colorize_disparity(d, vmax=max_disp)[..., ::-1]); files['disp_color'] = out / f'{name}_disp_color.png'
+    color = colorize_disparity(d, vmax=max_disp)[..., ::-1]
+    cv2.imwrite(str(out / f'{name}_disp_color.png'), color)
+    files['disp_color'] = out / f'{name}_disp_color.png'
     if result.get('conf') is not None:
-        k = result['conf'].numpy() if hasattr(result['conf'], 'numpy') else np.asarray(result['conf'])
-        cv2.imwrite(str(out / f'{name}_conf.png'), colorize_confidence(k)[..., 0]); files['conf'] = out / f'{name}_conf.png'
-    if calib is not None:
-        import tifffile
-        z = disp_to_depth(d, calib['f'], calib['baseline'], calib.get('doffs', 0.0)).astype(np.float32)
-        tifffile.imwrite(out / f'{name}_depth.tiff', z); files['depth'] = out / f'{name}_depth.tiff'
-        if ply:
-            h, w = d.shape
-            Q = calib.get('Q')
-            if Q is None: Q = q_matrix(calib['f'], calib['baseline'], calib.get('cx', (w - 1) / 2), calib.get('cy', (h - 1) / 2), calib.get('doffs', 0.0))
-            files['ply'] = write_ply(out / f'{name}.ply', *point_cloud(d, image, Q=Q))
+        k = result['conf']
+        k = k.numpy() if hasattr(k, 'numpy') else np.asarray(k)
+        cv2.imwrite(str(out / f'{name}_conf.png'), colorize_confidence(k)[..., 0])
+        files['conf'] = out / f'{name}_conf.png'
+    if calib is not None: files.update(_save_geometry(out, name, d, image, calib, ply))
     return files
 
 # %% ../nbs/14_predict.ipynb #e2a50eb3
 def read_calib(path) -> dict:
-    "A rectified calibration {f, baseline, doffs, cx, cy[, Q]} from calib.txt, FileStorage YAML/XML/JSON or plain JSON."
+    ("A rectified calibration {f, baseline, doffs, cx, cy[, Q]} from calib.txt, FileStorage "
+     "YAML/XML/JSON or plain JSON.")
     path = Path(path)
     if path.suffix.lower() == '.txt':
         c = read_calib_txt(path)
         cam = np.asarray(c['cam0'], np.float64).reshape(3, 3)
-        return {'f': cam[0, 0], 'baseline': float(c['baseline']), 'doffs': float(c.get('doffs', 0.0)), 'cx': cam[0, 2], 'cy': cam[1, 2]}
+        return {'f': cam[0, 0], 'baseline': float(c['baseline']),
+                'doffs': float(c.get('doffs', 0.0)), 'cx': cam[0, 2], 'cy': cam[1, 2]}
     c = read_filestorage(path)
     if 'f' in c and 'baseline' in c:
-        return {k: float(c[k]) for k in ('f', 'baseline', 'cx', 'cy') if k in c} | {'doffs': float(c.get('doffs', 0.0))}
+        return ({k: float(c[k]) for k in ('f', 'baseline', 'cx', 'cy') if k in c}
+                | {'doffs': float(c.get('doffs', 0.0))})
     if 'P1' not in c or 'P2' not in c:
-        raise ValueError(f'calibration {path}: needs the rectified projections P1 and P2, or f and baseline '
-                         f'(an unrectified M1/D1/R/T calibration must be rectified first); has {", ".join(sorted(c)) or "nothing"}')
-    P1, P2 = np.asarray(c['P1'], np.float64).reshape(3, 4), np.asarray(c['P2'], np.float64).reshape(3, 4)
+        raise ValueError(f'calibration {path}: needs the rectified projections P1 and P2, or f '
+                         f'and baseline (an unrectified M1/D1/R/T calibration must be rectified '
+                         f'first); has {", ".join(sorted(c)) or "nothing"}')
+    P1 = np.asarray(c['P1'], np.float64).reshape(3, 4)
+    P2 = np.asarray(c['P2'], np.float64).reshape(3, 4)
     f, cx, cy = P1[0, 0], P1[0, 2], P1[1, 2]
     out = {'f': f, 'baseline': abs(P2[0, 3] / P2[0, 0]), 'doffs': P2[0, 2] - cx, 'cx': cx, 'cy': cy}
     if 'Q' in c and np.shape(c['Q']) == (4, 4): out['Q'] = np.asarray(c['Q'], np.float64)
     return out
 
 # %% ../nbs/14_predict.ipynb #22f251b1
-def show_sample(sample: dict, result: dict, title: str | None = None, max_disp: float | None = None):
-    "One sample as a figure: left, GT, prediction, |error| (Figs. 6/8), confidence (Fig. 9)."
+def _sample_panels(sample: dict, result: dict, d, has_gt: bool, vmax: float) -> list:
+    "[(title, RGB image)] of `show_sample`: left, GT, prediction, |error| and confidence."
+    panels = [('left', sample['left'].permute(1, 2, 0).numpy())]
+    if has_gt:
+        gt = np.where(sample['valid'].numpy(), sample['disp'].numpy(), np.nan)
+        panels.append(('GT disparity', colorize_disparity(gt, vmax=vmax)))
+    branch = (f" (branch {'AB'[int(result['branch'])]})" if result.get('branch') is not None
+              else '')
+    panels.append(('prediction' + branch, colorize_disparity(d, vmax=vmax)))
+    if has_gt:
+        m = disparity_metrics(d, sample['disp'], sample['valid'])
+        err = colorize_error(np.abs(d - sample['disp'].numpy()), sample['valid'])
+        panels.append((f"|error|: MAE {m['mae']:.2f} px\n>3px {m['out3']:.1f} %", err))
+    if result.get('conf') is not None:
+        mean_k = float(np.mean(np.asarray(result['conf'])))
+        panels.append((f"confidence (mean {mean_k:.2f})", colorize_confidence(result['conf'])))
+    return panels
+
+# %% ../nbs/14_predict.ipynb #b249ffbe
+def _panel_grid(n: int, ncols: int, aspect: float, legend: bool = False, width: float = 7.5):
+    ("A figure `width` in wide with `n` image panels (height/width `aspect`), `ncols` a row, "
+     "and an axes for a legend under them if `legend`: (fig, [axes], legend axes or None).")
     import matplotlib.pyplot as plt
+    nrows = -(-n // ncols); ph = width / ncols * aspect
+    fig = plt.figure(figsize=(width, nrows * (ph + 0.6) + 0.3 * legend + 0.1),
+                     layout='constrained')
+    gs = fig.add_gridspec(nrows + legend, ncols, height_ratios=[ph] * nrows + [0.01] * legend)
+    ax = [fig.add_subplot(gs[i // ncols, i % ncols]) for i in range(n)]
+    lax = fig.add_subplot(gs[nrows, :]) if legend else None
+    if lax is not None: lax.axis('off')
+    return fig, ax, lax
+
+# %% ../nbs/14_predict.ipynb #8fadc8ec
+def show_sample(sample: dict, result: dict, title: str | None = None,
+                max_disp: float | None = None):
+    "One sample as a figure: left, GT, prediction, |error| (Figs. 6/8), confidence (Fig. 9)."
     d = np.asarray(result['disp'], np.float32)
     has_gt = 'disp' in sample and 'valid' in sample
     vmax = max_disp or float(np.nanmax(sample['disp'].numpy() if has_gt else d))
-    panels = [('left', sample['left'].permute(1, 2, 0).numpy())]
-    if has_gt: panels.append(('GT disparity', colorize_disparity(np.where(sample['valid'].numpy(), sample['disp'].numpy(), np.nan), vmax=vmax)))
-    panels.append(('prediction' + (f" (branch {'AB'[int(result['branch'])]})" if result.get('branch') is not None else ''), colorize_disparity(d, vmax=vmax)))
-    if has_gt:
-        m = disparity_metrics(d, sample['disp'], sample['valid'])
-        panels.append((f"|error|: MAE {m['mae']:.2f} px, >3px {m['out3']:.1f} %", colorize_error(np.abs(d - sample['disp'].numpy()), sample['valid'])))
-    if result.get('conf') is not None: panels.append((f"confidence (mean {float(np.mean(np.asarray(result['conf']))):.2f})", colorize_confidence(result['conf'])))
-    fig, ax = plt.subplots(1, len(panels), figsize=(2.8 * len(panels), 2.4), squeeze=False)
-    for a, (t, im) in zip(ax[0], panels): a.imshow(im); a.set_title(t, fontsize=8); a.axis('off')
-    if has_gt: error_legend(ax[0][3])
+    panels = _sample_panels(sample, result, d, has_gt, vmax)
+    fig, ax, lax = _panel_grid(len(panels), min(len(panels), 3), d.shape[0] / d.shape[1],
+                               legend=has_gt)
+    fig.set_figheight(fig.get_figheight() + 0.35)                    # room for the title
+    for a, (t, im) in zip(ax, panels): a.imshow(im); a.set_title(t); a.axis('off')
+    if has_gt: error_legend(lax)
     from matplotlib.cm import ScalarMappable
-    from matplotlib.colors import Normalize                          # the disparity scale of GT and prediction
-    fig.colorbar(ScalarMappable(Normalize(0, vmax), 'magma'), ax=ax[0][2 if has_gt else 1],
-                 fraction=0.046, pad=0.03, shrink=0.8, label='px')
-    fig.suptitle(title or sample.get('name', ''), fontsize=9); fig.tight_layout()
+    from matplotlib.colors import Normalize            # the disparity scale of GT and prediction
+    fig.colorbar(ScalarMappable(Normalize(0, vmax), 'magma'), ax=ax[2 if has_gt else 1],
+                 shrink=0.8, label='px')
+    fig.suptitle(title or sample.get('name', ''))
     return fig
 
+# %% ../nbs/14_predict.ipynb #fbec28c2
 def show_error_maps(sample: dict, preds: dict, ncols: int | None = None):
     "Figs. 6/8 style: left image, then one |error| map per method of `preds` ({name: disp [H,W]})."
-    import matplotlib.pyplot as plt
     gt, v = sample['disp'].numpy(), sample['valid'].numpy()
-    fig, ax = plt.subplots(1, len(preds) + 1, figsize=(2.8 * (len(preds) + 1), 2.4), squeeze=False)
-    ax[0][0].imshow(sample['left'].permute(1, 2, 0).numpy()); ax[0][0].set_title('left', fontsize=8)
-    for a, (name, d) in zip(ax[0][1:], preds.items()):
+    n = len(preds) + 1
+    fig, ax, lax = _panel_grid(n, ncols or min(n, 2 if n in (2, 4) else 3),
+                               gt.shape[0] / gt.shape[1], legend=True)
+    ax[0].imshow(sample['left'].permute(1, 2, 0).numpy()); ax[0].set_title('left')
+    for a, (name, d) in zip(ax[1:], preds.items()):
         d = np.asarray(d, np.float32); m = disparity_metrics(d, gt, v)
         a.imshow(colorize_error(np.abs(d - gt), v))
-        a.set_title(f"{name}: MAE {m['mae']:.2f}" + (f", density {m['density']:.0f} %" if m['density'] < 100 else ''), fontsize=8)
-    for a in ax[0]: a.axis('off')
-    error_legend(ax[0][1]); fig.tight_layout()
+        density = f"\ndensity {m['density']:.0f} %" if m['density'] < 100 else ''
+        a.set_title(f"{name}\nMAE {m['mae']:.2f} px" + density)
+    for a in ax: a.axis('off')
+    error_legend(lax)
     return fig
 
+# %% ../nbs/14_predict.ipynb #9a6149cf
 def viewer(dataset, predict, max_disp: float | None = None):
-    "An ipywidgets slider stepping through `dataset`, showing `show_sample` of `predict(left, right)`."
+    ("An ipywidgets slider stepping through `dataset`, showing `show_sample` of "
+     "`predict(left, right)`.")
     import ipywidgets as widgets, matplotlib.pyplot as plt
     out = widgets.Output()
     def _show(i):
         s = dataset[int(i)]
         res = predict(s['left'], s['right'])
         res = res if isinstance(res, dict) else {'disp': res, 'conf': None, 'branch': None}
-        res = {k: (v.numpy() if hasattr(v, 'numpy') and k != 'branch' else v) for k, v in res.items()}
+        res = {k: (v.numpy() if hasattr(v, 'numpy') and k != 'branch' else v)
+               for k, v in res.items()}
         with out:
             out.clear_output(wait=True)
             fig = show_sample(s, res, max_disp=max_disp); plt.show(fig)
@@ -304,73 +407,99 @@ def _calib_from_args(a) -> dict | None:
     "The calibration of --calib or --f/--baseline/--doffs/--cx/--cy, or None."
     if a.calib: c = read_calib(a.calib)
     elif a.f is not None or a.baseline is not None:
-        if a.f is None or a.baseline is None: raise ValueError('--f and --baseline must be given together')
+        if a.f is None or a.baseline is None:
+            raise ValueError('--f and --baseline must be given together')
         c = {'f': a.f, 'baseline': a.baseline, 'doffs': a.doffs}
     else: return None
     for k in ('cx', 'cy'):
         if getattr(a, k) is not None: c[k] = getattr(a, k)
     return c
 
+# %% ../nbs/14_predict.ipynb #88c9fc85
 def _method(a, cfg: Config | None = None):
     "A Predictor (--checkpoint, --model, else the default registered model) or a baseline."
     if a.method in (None, 'model'):
         if a.checkpoint:
-            return Predictor.from_checkpoint(a.checkpoint, device=a.device, cfg=cfg, precision=a.precision)
-        return Predictor.pretrained(getattr(a, 'model', None), device=a.device, cfg=cfg, precision=a.precision)
+            return Predictor.from_checkpoint(a.checkpoint, device=a.device, cfg=cfg,
+                                             precision=a.precision)
+        return Predictor.pretrained(getattr(a, 'model', None), device=a.device, cfg=cfg,
+                                    precision=a.precision)
     if a.checkpoint: raise ValueError(f'--method {a.method} takes no --checkpoint')
     max_disp = a.max_disp or (cfg.max_disp if cfg else 192)
     return baseline(a.method, max_disp)
 
+# %% ../nbs/14_predict.ipynb #e45c385c
 def _run(fn, argv, prog):
     "Run a CLI body; user errors become one line on stderr and exit status 2."
     try: return fn(argv)
     except (ValueError, FileNotFoundError, OSError) as e:
         print(f'{prog}: error: {e}', file=sys.stderr); return 2
 
+# %% ../nbs/14_predict.ipynb #45196130
 def predict_parser() -> argparse.ArgumentParser:
     "The options of `bsdual predict`."
-    p = argparse.ArgumentParser(prog='bsdual predict', description='Disparity, confidence, depth and point cloud for stereo pairs.')
-    p.add_argument('left', help='left image, or a folder of left images'); p.add_argument('right', help='right image, or a folder of right images (same names)')
-    p.add_argument('--checkpoint', help='a bsdual checkpoint (model.pt)'); p.add_argument('--method', choices=('model',) + BASELINES, default=None, help='a baseline instead of a checkpoint')
+    p = argparse.ArgumentParser(prog='bsdual predict', description='Disparity, confidence, depth '
+                                'and point cloud for stereo pairs.')
+    p.add_argument('left', help='left image, or a folder of left images')
+    p.add_argument('right', help='right image, or a folder of right images (same names)')
+    p.add_argument('--checkpoint', help='a bsdual checkpoint (model.pt)')
+    p.add_argument('--method', choices=('model',) + BASELINES, default=None,
+                   help='a baseline instead of a checkpoint')
     p.add_argument('--model', default=None,
                    help='a registered model (bsdual models) [default: the default model]')
     p.add_argument('--scale', default='auto',
                    help="models: predict on the pair resized by this factor, disparity scaled back;"
                         " auto: from the image width and the model's S [auto]")
     p.add_argument('--no-check', action='store_true', help='no rectification check of the pairs')
-    p.add_argument('--max-disp', type=int, default=None, help='disparity range of a baseline [default 192]')
-    p.add_argument('--out', required=True, help='output folder'); p.add_argument('--device', default=None, help='cpu, cuda, cuda:1 ... [default: cuda if available]')
-    g = p.add_argument_group('calibration (for depth and the point cloud)')
-    g.add_argument('--calib', help='calib.txt (Middlebury/ETH3D), rectified FileStorage YAML/JSON (P1, P2[, Q]) or JSON {f, baseline, ...}')
-    g.add_argument('--f', type=float, help='focal length (px)'); g.add_argument('--baseline', type=float, help='baseline (mm)')
-    g.add_argument('--doffs', type=float, default=0.0, help='principal point offset cx_right - cx_left (px)')
-    g.add_argument('--cx', type=float); g.add_argument('--cy', type=float)
-    g.add_argument('--no-ply', action='store_true', help='skip the point cloud')
+    p.add_argument('--max-disp', type=int, default=None,
+                   help='disparity range of a baseline [default 192]')
+    p.add_argument('--out', required=True, help='output folder')
+    p.add_argument('--device', default=None,
+                   help='cpu, cuda, cuda:1 ... [default: cuda if available]')
+    _add_calib_args(p)
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     p.add_argument('--precision', choices=PRECISIONS, default=None,
                    help="auto | fp32 | bf16 | fp16 [default: the checkpoint's preset key]")
     return p
 
+# %% ../nbs/14_predict.ipynb #a628a9e8
+def _add_calib_args(p):
+    "The calibration options of `bsdual predict`, a group of their own."
+    g = p.add_argument_group('calibration (for depth and the point cloud)')
+    g.add_argument('--calib', help='calib.txt (Middlebury/ETH3D), rectified FileStorage YAML/JSON '
+                                   '(P1, P2[, Q]) or JSON {f, baseline, ...}')
+    g.add_argument('--f', type=float, help='focal length (px)')
+    g.add_argument('--baseline', type=float, help='baseline (mm)')
+    g.add_argument('--doffs', type=float, default=0.0,
+                   help='principal point offset cx_right - cx_left (px)')
+    g.add_argument('--cx', type=float); g.add_argument('--cy', type=float)
+    g.add_argument('--no-ply', action='store_true', help='skip the point cloud')
+
+# %% ../nbs/14_predict.ipynb #50503692
 def _predict(argv):
     "Body of `bsdual predict`."
     a = predict_parser().parse_args(argv)
     calib = _calib_from_args(a)
     method = _method(a)
     lp, rp = Path(a.left), Path(a.right)
-    if lp.is_dir() != rp.is_dir(): raise ValueError(f'LEFT and RIGHT must both be files or both be folders: {lp}, {rp}')
+    if lp.is_dir() != rp.is_dir():
+        raise ValueError(f'LEFT and RIGHT must both be files or both be folders: {lp}, {rp}')
     pairs = folder_pairs(lp, rp) if lp.is_dir() else [(lp.stem, lp, rp)]
     from tqdm.auto import tqdm
     md = method.cfg.max_disp if isinstance(method, Predictor) else (a.max_disp or 192)
-    for name, l_path, r_path in tqdm(pairs, desc='predict', unit='pair', disable=a.quiet or len(pairs) == 1):
+    for name, l_path, r_path in tqdm(pairs, desc='predict', unit='pair',
+                                     disable=a.quiet or len(pairs) == 1):
         l, r = load_pair(l_path, r_path)
         if name == pairs[0][0] and isinstance(method, Predictor):   # once, before the first pair
             print(f'bsdual predict: precision {method.precision}', file=sys.stderr)   # (lesson 91)
         res = _predict_one(method, l, r, a, str(l_path))
-        files = save_prediction(a.out, name, res, image=l, calib=calib, max_disp=md, ply=not a.no_ply)
+        files = save_prediction(a.out, name, res, image=l, calib=calib, max_disp=md,
+                                ply=not a.no_ply)
         if len(pairs) == 1: print('\n'.join(f'{k}: {v}' for k, v in files.items()))
     print(f'wrote {len(pairs)} prediction(s) to {a.out}')
     return 0
 
+# %% ../nbs/14_predict.ipynb #f61051a4
 def _predict_one(method, l, r, a, source: str) -> dict:
     "One pair: the rectification check and the scaled prediction, their warnings on stderr."
     from bsdual.owndata import (rectification_check, unrectified_message, predict_scaled,
@@ -383,33 +512,44 @@ def _predict_one(method, l, r, a, source: str) -> dict:
     if res['saturated']: warn(saturation_message(res, method.cfg.max_disp, source))
     return res
 
+# %% ../nbs/14_predict.ipynb #5c52b475
 def predict_main(argv=None) -> int:
     "`bsdual predict LEFT RIGHT --checkpoint CKPT --out DIR [...]`."
     return _run(_predict, list(sys.argv[1:] if argv is None else argv), 'bsdual predict')
 
-# %% ../nbs/14_predict.ipynb #88c9fc85
-def evaluate(method, dataset, name: str = 'method', limit: int | None = None, progress: bool = True) -> list[dict]:
-    "Per-sample metric dicts of `method` (Predictor or fn(left, right) -> disp) over a labelled dataset."
+# %% ../nbs/14_predict.ipynb #3a1e42c2
+def evaluate(method, dataset, name: str = 'method', limit: int | None = None,
+             progress: bool = True) -> list[dict]:
+    ("Per-sample metric dicts of `method` (Predictor or fn(left, right) -> disp) over a labelled "
+     "dataset.")
     from tqdm.auto import tqdm
     n = len(dataset) if limit is None else min(limit, len(dataset))
     rows = []
     for i in tqdm(range(n), desc=f'evaluate {name}', unit='pair', disable=not progress):
         s = dataset[i]
-        if 'disp' not in s or 'valid' not in s: raise ValueError(f'sample {s.get("name", i)} has no ground truth (disp, valid): cannot evaluate')
-        if s['left'].shape != s['right'].shape: raise ValueError(f'sample {s.get("name", i)}: left and right differ in size')
+        if 'disp' not in s or 'valid' not in s:
+            raise ValueError(f'sample {s.get("name", i)} has no ground truth (disp, valid): '
+                             'cannot evaluate')
+        if s['left'].shape != s['right'].shape:
+            raise ValueError(f'sample {s.get("name", i)}: left and right differ in size')
         d = method(s['left'], s['right'])
         f, b = s.get('f'), s.get('baseline')
-        m = disparity_metrics(d, s['disp'], s['valid'], s.get('valid_noc'), f=f, baseline=b, doffs=float(s.get('doffs', 0.0) or 0.0))
+        m = disparity_metrics(d, s['disp'], s['valid'], s.get('valid_noc'), f=f, baseline=b,
+                              doffs=float(s.get('doffs', 0.0) or 0.0))
         rows.append({'name': str(s.get('name', i)), **m})
     return rows
 
-def _write_results(out: Path, stem: str, meta: dict, rows: list, summary: dict) -> tuple[Path, Path]:
+# %% ../nbs/14_predict.ipynb #35316c00
+def _write_results(out: Path, stem: str, meta: dict, rows: list,
+                   summary: dict) -> tuple[Path, Path]:
     "OUT/STEM.json and OUT/STEM.csv."
     out.mkdir(parents=True, exist_ok=True)
     clean = lambda v: None if isinstance(v, float) and not math.isfinite(v) else v
     js = out / f'{stem}.json'
-    js.write_text(json.dumps({**meta, 'summary': {k: {a: clean(b) for a, b in v.items()} for k, v in summary.items()},
-                              'samples': [{k: clean(v) for k, v in r.items()} for r in rows]}, indent=1))
+    js.write_text(json.dumps({**meta, 'summary': {k: {a: clean(b) for a, b in v.items()}
+                                                  for k, v in summary.items()},
+                              'samples': [{k: clean(v) for k, v in r.items()} for r in rows]},
+                             indent=1))
     cs = out / f'{stem}.csv'
     keys = ['name'] + [k for k in summary]
     with open(cs, 'w', newline='') as fh:
@@ -418,22 +558,36 @@ def _write_results(out: Path, stem: str, meta: dict, rows: list, summary: dict) 
         for stat in ('mean', 'std'): wr.writerow([stat] + [summary[k][stat] for k in keys[1:]])
     return js, cs
 
+# %% ../nbs/14_predict.ipynb #026cee42
 def evaluate_parser() -> argparse.ArgumentParser:
     "The options of `bsdual evaluate`."
-    p = argparse.ArgumentParser(prog='bsdual evaluate', description="A dataset's table (as in the paper) for a checkpoint or a baseline.")
-    p.add_argument('--checkpoint', help='a bsdual checkpoint'); p.add_argument('--method', choices=('model',) + BASELINES, default=None, help='evaluate a baseline instead')
-    p.add_argument('--data', required=True, help='synthetic, scared, servct, kitti2012, eth3d, sceneflow, middlebury')
-    p.add_argument('--root', default=None, help='dataset folder (not needed for synthetic)'); p.add_argument('--split', default=None, help='[default: test for synthetic, scared, servct, sceneflow; train (the labelled part) for kitti2012, eth3d, middlebury]')
-    p.add_argument('--preset', default=None, help='preset for the synthetic data / expected architecture [default: the checkpoint\'s, else tiny]')
-    p.add_argument('--max-disp', type=int, default=None, help="a baseline's disparity range [default: the preset's S]")
-    p.add_argument('--arg', action='append', default=[], metavar='KEY=VALUE', help='extra keyword for get_dataset (e.g. fold=1); repeatable')
-    p.add_argument('--out', default='eval', help='folder for the JSON and CSV [default: eval]'); p.add_argument('--device', default=None)
-    p.add_argument('--limit', type=int, default=None, help='evaluate the first N samples only'); p.add_argument('--quiet', action='store_true')
+    p = argparse.ArgumentParser(prog='bsdual evaluate', description="A dataset's table (as in the "
+                                "paper) for a checkpoint or a baseline.")
+    p.add_argument('--checkpoint', help='a bsdual checkpoint')
+    p.add_argument('--method', choices=('model',) + BASELINES, default=None,
+                   help='evaluate a baseline instead')
+    p.add_argument('--data', required=True,
+                   help='synthetic, scared, servct, kitti2012, eth3d, sceneflow, middlebury')
+    p.add_argument('--root', default=None, help='dataset folder (not needed for synthetic)')
+    p.add_argument('--split', default=None, help='[default: test for synthetic, scared, servct, '
+                   'sceneflow; train (the labelled part) for kitti2012, eth3d, middlebury]')
+    p.add_argument('--preset', default=None, help='preset for the synthetic data / expected '
+                   'architecture [default: the checkpoint\'s, else tiny]')
+    p.add_argument('--max-disp', type=int, default=None,
+                   help="a baseline's disparity range [default: the preset's S]")
+    p.add_argument('--arg', action='append', default=[], metavar='KEY=VALUE',
+                   help='extra keyword for get_dataset (e.g. fold=1); repeatable')
+    p.add_argument('--out', default='eval', help='folder for the JSON and CSV [default: eval]')
+    p.add_argument('--device', default=None)
+    p.add_argument('--limit', type=int, default=None, help='evaluate the first N samples only')
+    p.add_argument('--quiet', action='store_true')
     p.add_argument('--precision', choices=PRECISIONS, default=None,
                    help="auto | fp32 | bf16 | fp16 [default: the checkpoint's preset key]")
     return p
 
-EVAL_SPLIT = {'synthetic': 'test', 'scared': 'test', 'servct': 'test', 'sceneflow': 'test', 'kitti2012': 'train', 'eth3d': 'train', 'middlebury': 'train'}
+# %% ../nbs/14_predict.ipynb #0e934f4e
+EVAL_SPLIT = {'synthetic': 'test', 'scared': 'test', 'servct': 'test', 'sceneflow': 'test',
+              'kitti2012': 'train', 'eth3d': 'train', 'middlebury': 'train'}
 
 def _dataset_kwargs(args: list[str]) -> dict:
     "Parse --arg KEY=VALUE (ints and floats converted)."
@@ -447,6 +601,17 @@ def _dataset_kwargs(args: list[str]) -> dict:
         kw[k] = v
     return kw
 
+# %% ../nbs/14_predict.ipynb #6935b1f0
+def _eval_meta(a, cfg: Config, method, label: str, summary: dict, skipped: list) -> dict:
+    "The settings of a `bsdual evaluate` run, as its JSON file records them."
+    md = cfg.max_disp if isinstance(method, Predictor) else (a.max_disp or cfg.max_disp)
+    return {'data': a.data, 'split': a.split, 'root': a.root, 'method': label,
+            'checkpoint': a.checkpoint, 'preset': cfg.name, 'max_disp': md,
+            'table': [[t, k] for t, k in table_columns(a.data, summary)], 'skipped': skipped,
+            'holes': 'accuracy over pixels with GT and a prediction; density = % of GT pixels '
+                     'predicted; outN_holes counts holes as outliers'}
+
+# %% ../nbs/14_predict.ipynb #aa7016e2
 def _evaluate(argv):
     "Body of `bsdual evaluate`."
     a = evaluate_parser().parse_args(argv)
@@ -457,23 +622,24 @@ def _evaluate(argv):
     else: cfg, mname = cfg or load_preset('tiny'), a.method
     a.data = a.data.lower().replace('-', '').replace('_', '')
     a.split = a.split or EVAL_SPLIT.get(a.data, 'test')
-    ds = get_dataset(a.data, root=a.root, split=a.split, labelled=True, cfg=cfg, **_dataset_kwargs(a.arg))
+    ds = get_dataset(a.data, root=a.root, split=a.split, labelled=True, cfg=cfg,
+                     **_dataset_kwargs(a.arg))
     rows = evaluate(method, ds, mname, a.limit, progress=not a.quiet)
     if not rows: raise ValueError(f'dataset {a.data} ({a.split}) has no samples')
     skipped = []
     if a.data == 'scared': rows, skipped = scared_depth_protocol(rows)
     summary = summarize(rows)
     label = {'model': mname}.get(a.method or 'model', a.method)
-    print(f'{a.data} / {a.split}: {len(rows)} samples' + (f' ({len(skipped)} skipped: GT covers < 10 %: {", ".join(map(str, skipped))})' if skipped else ''))
+    print(f'{a.data} / {a.split}: {len(rows)} samples'
+          + (f' ({len(skipped)} skipped: GT covers < 10 %: {", ".join(map(str, skipped))})'
+             if skipped else ''))
     print(format_table({label: summary}, a.data))
-    meta = {'data': a.data, 'split': a.split, 'root': a.root, 'method': label, 'checkpoint': a.checkpoint,
-            'preset': cfg.name, 'max_disp': cfg.max_disp if isinstance(method, Predictor) else (a.max_disp or cfg.max_disp),
-            'table': [[t, k] for t, k in table_columns(a.data, summary)], 'skipped': skipped,
-            'holes': 'accuracy over pixels with GT and a prediction; density = % of GT pixels predicted; outN_holes counts holes as outliers'}
+    meta = _eval_meta(a, cfg, method, label, summary, skipped)
     js, cs = _write_results(Path(a.out), f'{a.data}_{a.split}_{label}', meta, rows, summary)
     print(f'wrote {js} and {cs}')
     return 0
 
+# %% ../nbs/14_predict.ipynb #344b8fc5
 def evaluate_main(argv=None) -> int:
     "`bsdual evaluate --checkpoint CKPT | --method sgm|stereo-ucl --data NAME [...]`."
     return _run(_evaluate, list(sys.argv[1:] if argv is None else argv), 'bsdual evaluate')

@@ -130,16 +130,17 @@ def render_point_cloud(ax, xyz, rgb=None, max_points: int = 6000, elev: float = 
     return ax
 
 # %% ../nbs/13_reconstruction.ipynb #196306f0
-def show_reconstruction(clouds: dict, figsize=(11, 4), **kw):
+def show_reconstruction(clouds: dict, figsize=(9.5, 3.6), **kw):
     ("A figure with one 3D view per entry of `clouds` ({title: (xyz, rgb)}), sharing the axis "
-     "limits.")
+     "limits; up to 3 views a row, each row of size `figsize`.")
     import matplotlib.pyplot as plt
-    fig = plt.figure(figsize=figsize)
+    ncol = min(max(len(clouds), 1), 3); nrow = max(-(-len(clouds) // ncol), 1)
+    fig = plt.figure(figsize=(figsize[0], figsize[1] * nrow))
     allp = (np.concatenate([c[0] for c in clouds.values() if len(c[0])])
             if any(len(c[0]) for c in clouds.values()) else np.zeros((1, 3)))
     lo, hi = np.percentile(allp, 1, 0), np.percentile(allp, 99, 0)
     for i, (title, (xyz, rgb)) in enumerate(clouds.items()):
-        ax = fig.add_subplot(1, len(clouds), i + 1, projection='3d')
+        ax = fig.add_subplot(nrow, ncol, i + 1, projection='3d')
         render_point_cloud(ax, xyz, rgb, **kw)
         ax.set_xlim(lo[0], hi[0]); ax.set_ylim(lo[1], hi[1]); ax.set_zlim(lo[2], hi[2])
         ax.set_title(title)

@@ -9,25 +9,27 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
-from .config import Config, ConfigError, add_config_args, config_from_args, overrides_from_args, load_preset
+from .config import (Config, ConfigError, add_config_args, config_from_args,
+                           overrides_from_args, load_preset)
 from .data import AugmentedDataset, collate, reflective_mask, pad_to_multiple, unpad
 from .denet import DEnet
 from .losses import full_loss, self_loss, value_loss, head_weights, gt_valid
 from .dual import DualBranch, seeded_branch, branch_from_pretrained, predict_pair
 from .precision import resolve_precision
 # the plumbing (appendix 92); also re-exported from here, where scripts and tests import it
-from .engine import (TrainSetupError, IndexStream, EpochItems, shard_loader, _mix, DATASETS, RunData,
-                           make_data, DistContext, resolve_device, setup_distributed, all_reduce, DistBatchNorm,
-                           convert_batchnorm, allreduce_grads, data_parallel, zero_touch, StepRunner, PLAIN,
-                           distribute, to_device, barrier, teardown, _allreduce_mean, _allreduce_sum, atomic_save,
+from .engine import (TrainSetupError, IndexStream, EpochItems, shard_loader, _mix, DATASETS,
+                           RunData, make_data, DistContext, resolve_device, setup_distributed,
+                           all_reduce, DistBatchNorm, convert_batchnorm, allreduce_grads,
+                           data_parallel, zero_touch, StepRunner, PLAIN, distribute, to_device,
+                           barrier, teardown, _allreduce_mean, _allreduce_sum, atomic_save,
                            atomic_link, load_checkpoint, rng_state, set_rng_state, cpu_state_dict,
-                           checkpoint_dict, save_checkpoint, restore_optim, check_resume, RunLog, read_log,
-                           compact_log, progress_bar, DiskFullError, NonFiniteValue, check_outputs,
-                           nonfinite_grad, FirstNonFinite)
+                           checkpoint_dict, save_checkpoint, restore_optim, check_resume, RunLog,
+                           read_log, compact_log, progress_bar, DiskFullError, NonFiniteValue,
+                           check_outputs, nonfinite_grad, FirstNonFinite)
 _check_resume = check_resume                   # the older private name, still imported by tests
 
 # %% auto #0
-__all__ = ['STAGES', 'NonFiniteLossError', 'parse_stages', 'HalvingLR', 'branch_seeds', 'build_model', 'from_denet', 'loss_mask',
+__all__ = ['STAGES', 'parse_stages', 'NonFiniteLossError', 'HalvingLR', 'branch_seeds', 'build_model', 'from_denet', 'loss_mask',
            'pretrain_loss', 'per_sample', 'supervised_loss', 'unsupervised_loss', 'warmup_step', 'semi_step', 'bn_sees',
            'teacher_loss', 'ema_update', 'evaluate', 'Trainer', 'train', 'train_parser', 'train_main', 'plot_training',
            'plot_stages']
@@ -35,9 +37,6 @@ __all__ = ['STAGES', 'NonFiniteLossError', 'parse_stages', 'HalvingLR', 'branch_
 # %% ../nbs/10_training.ipynb #40137c57
 STAGES = ('pretrain', 'warmup', 'semi')
 _STAGE_ID = {s: i for i, s in enumerate(STAGES)}
-
-class NonFiniteLossError(RuntimeError):
-    "A loss became NaN or infinite; the run stops and the last good checkpoint is kept."
 
 def parse_stages(stages, single: bool = False) -> tuple[str, ...]:
     "Stages in protocol order, from 'pretrain,warmup' or a sequence; errors name the bad one."
@@ -53,6 +52,11 @@ def parse_stages(stages, single: bool = False) -> tuple[str, ...]:
                               'partner); use --stages pretrain,warmup')
     return tuple(s for s in STAGES if s in stages)
 
+# %% ../nbs/10_training.ipynb #c90d3946
+class NonFiniteLossError(RuntimeError):
+    "A loss became NaN or infinite; the run stops and the last good checkpoint is kept."
+
+# %% ../nbs/10_training.ipynb #c5ca6fe5
 class HalvingLR:
     "The lr factor `0.5 ** floor(t * halvings / total)` at step t of a stage of `total` steps."
     def __init__(self, total: int, halvings: int = 4):
@@ -62,14 +66,18 @@ class HalvingLR:
 
 # %% ../nbs/10_training.ipynb #21757b3e
 def branch_seeds(seed: int) -> tuple[int, int]:
-    "The default seeds of the two branches' re-drawn layers for run seed `seed`: (2 seed + 1, 2 seed + 2)."
+    ("The default seeds of the two branches' re-drawn layers for run seed `seed`: "
+     "(2 seed + 1, 2 seed + 2).")
     return 2 * int(seed) + 1, 2 * int(seed) + 2
 
-def _kind(stage: str, single: bool) -> str: return 'denet' if stage == 'pretrain' else ('branch' if single else 'dual')
+# %% ../nbs/10_training.ipynb #a15e665a
+def _kind(stage: str, single: bool) -> str:
+    return 'denet' if stage == 'pretrain' else ('branch' if single else 'dual')
 
 def build_model(kind: str, cfg: Config, seeds=(1, 2)) -> nn.Module:
-    "A freshly (and reproducibly) initialised model of `kind`: denet (seeded by cfg.seed), branch or dual."
-    if cfg.arch != 'bsdual':                                     # another architecture (bsdual.config.ARCHS)
+    ("A freshly (and reproducibly) initialised model of `kind`: denet (seeded by cfg.seed), "
+     "branch or dual.")
+    if cfg.arch != 'bsdual':                       # another architecture (bsdual.config.ARCHS)
         from bsdual.config import arch_module
         return arch_module(cfg.arch).build_model(kind, cfg, seeds)
     if kind == 'dual': return DualBranch(cfg, seeds)
@@ -78,6 +86,7 @@ def build_model(kind: str, cfg: Config, seeds=(1, 2)) -> nn.Module:
         torch.manual_seed(cfg.seed)
         return DEnet(cfg)
 
+# %% ../nbs/10_training.ipynb #1be94748
 def from_denet(denet_state: dict, cfg: Config, single: bool, seeds=(1, 2)) -> nn.Module:
     "The warm-up model built from a (pre-trained) DEnet: two branches, or one for --single."
     if single: return branch_from_pretrained(denet_state, cfg, seeds[0])
@@ -90,6 +99,7 @@ def loss_mask(batch: dict, cfg: Config):
     if 'reflective' in batch: return batch['reflective'].bool()   # [B, H, W], before gamma
     return reflective_mask(batch['left'], sat=cfg.reflect_sat, val=cfg.reflect_val)   # un-augmented
 
+# %% ../nbs/10_training.ipynb #57826d83
 def pretrain_loss(heads, target, cfg: Config, mask=None):
     "Deep-supervised L_value (Eq. 13) of a bare DEnet: sum over heads of w_h L_value(D_h)."
     Dgt, valid = target['disp'], target.get('valid')
@@ -98,12 +108,14 @@ def pretrain_loss(heads, target, cfg: Config, mask=None):
                 for i, wv, _, _ in head_weights(heads, cfg))
     return total, {'value': total.item()}
 
+# %% ../nbs/10_training.ipynb #093db291
 def _sl(x, i):
     "Sample i of a batch entry (tensor [B, ...] or list), keeping the batch axis."
     return x[i:i + 1] if torch.is_tensor(x) or isinstance(x, list) else x
 
 def _heads_i(heads, i): return [{k: _sl(v, i) for k, v in h.items()} for h in heads]
 
+# %% ../nbs/10_training.ipynb #902443c7
 def per_sample(fn, n: int):
     "Mean over samples i < n of fn(i) -> (loss, terms): the 1/HW of every equation is per image."
     tot, terms = 0.0, {}
@@ -113,7 +125,7 @@ def per_sample(fn, n: int):
         for k, v in t.items(): terms[k] = terms.get(k, 0.0) + v / n
     return tot / n, terms
 
-# %% ../nbs/10_training.ipynb #57826d83
+# %% ../nbs/10_training.ipynb #b0072641
 def supervised_loss(out, batch: dict, cfg: Config, kind: str):
     "Labelled batch: L_value (kind 'denet'), L_full (Eq. 15, 'branch'), L_full,a + L_full,b."
     mask, n = loss_mask(batch, cfg), batch['left'].shape[0]
@@ -129,6 +141,7 @@ def supervised_loss(out, batch: dict, cfg: Config, kind: str):
                          **{f'{k}_b': v for k, v in tb.items()}}
     return per_sample(both, n)
 
+# %% ../nbs/10_training.ipynb #0bcd3ece
 def unsupervised_loss(out, batch: dict, cfg: Config):
     "Unlabelled batch: L_self = L_APS + L_ACS (Eq. 10) of the two branches (teachers detached)."
     mask = loss_mask(batch, cfg)
@@ -146,6 +159,7 @@ def warmup_step(net, lab: dict, cfg: Config, kind: str = 'dual', run: StepRunner
         run.backward(loss)
     return {'L_value' if kind == 'denet' else 'L_full': loss.item()}, terms
 
+# %% ../nbs/10_training.ipynb #6556bb36
 def semi_step(net, lab: dict, unl: list, cfg: Config, run: StepRunner = PLAIN, teachers=None):
     "Gradients of one semi-supervised step: L_full on the labelled batch, L_self on the unlabelled."
     seen = []
@@ -177,6 +191,7 @@ def bn_sees(net, batches, run: StepRunner = PLAIN):
         for b in batches:
             with run.part(): net(b['left'], b['right'])
 
+# %% ../nbs/10_training.ipynb #1c342bbf
 def teacher_loss(out, teachers, batch: dict, cfg: Config):
     "L_self of each branch from its own teacher: T_a -> A plus T_b -> B (APS + ACS, one direction)."
     with torch.no_grad():
@@ -186,6 +201,7 @@ def teacher_loss(out, teachers, batch: dict, cfg: Config):
     l_b, terms_b = unsupervised_loss((t_b, out[1]), batch, one_way)
     return l_a + l_b, {k: v + terms_b[k] for k, v in terms_a.items()}
 
+# %% ../nbs/10_training.ipynb #b1302327
 @torch.no_grad()
 def ema_update(teachers, students, decay: float):
     "theta_T <- decay theta_T + (1 - decay) theta for each (teacher, student); buffers copied."
@@ -204,6 +220,7 @@ def _metrics(pred, gt, keep) -> tuple[float, float]:
         e = (pred - gt).abs()[keep]
         return float(e.mean()), float((e > 3).float().mean() * 100)
 
+# %% ../nbs/10_training.ipynb #355f9261
 def _chunks(ds, idx, size):
     "Batches (collated when the samples share a shape) of the samples `idx` of `ds`."
     for j in range(0, len(idx), size):
@@ -211,9 +228,10 @@ def _chunks(ds, idx, size):
         if len({tuple(s['left'].shape) for s in ss}) == 1: yield collate(ss)
         else: yield from (collate([s]) for s in ss)
 
+# %% ../nbs/10_training.ipynb #4401a4e5
 def _predict(model, kind, left, right) -> dict:
     "Eval-mode prediction of a DEnet, a branch or a dual model (padded to a multiple of 16)."
-    if kind != 'denet' and model.cfg.arch != 'bsdual':           # that architecture's own test protocol
+    if kind != 'denet' and model.cfg.arch != 'bsdual':   # that architecture's own test protocol
         from bsdual.config import arch_module
         pp = arch_module(model.cfg.arch).predict_pair
         return pp(model.branches if kind == 'dual' else (model,), left, right)
@@ -226,39 +244,56 @@ def _predict(model, kind, left, right) -> dict:
             return {'disp': unpad(model(lp, rp)[-1]['D'], pads)}
     finally: model.train(was)
 
-@torch.no_grad()
-def evaluate(model, kind: str, data: RunData, cfg: Config, ctx: DistContext = None, batch_size: int = 4) -> dict:
-    "Validation EPE / >3px of the predicted disparity; SCU, per-branch SCU and disagreement on the unlabelled set."
-    ctx = ctx or DistContext()
-    dt = next(model.parameters()).dtype
-    dev, out = ctx.device, {}
-    if data.val is not None:
-        acc = torch.zeros(3, dtype=torch.float64)                                    # EPE sum, bad3 sum, n
-        for b in _chunks(data.val, list(range(ctx.rank, len(data.val), ctx.world)), batch_size):
-            r = _predict(model, kind, b['left'].to(dev, dt), b['right'].to(dev, dt))
-            keep = gt_valid(b['disp'], cfg.max_disp, b.get('valid'))
-            for i in range(len(b['disp'])):
-                epe, bad = _metrics(r['disp'][i].double().cpu(), b['disp'][i].double(), keep[i])
-                if math.isfinite(epe): acc += torch.tensor([epe, bad, 1.0], dtype=torch.float64)
-        acc = _allreduce_sum(acc, ctx)
-        n = max(acc[2].item(), 1)
-        out.update(val_epe=acc[0].item() / n, val_bad3=acc[1].item() / n, val_n=int(acc[2].item()))
-    if data.unlabelled is not None and kind != 'denet':
-        acc = torch.zeros(5, dtype=torch.float64)                                    # SCU, SCU_a, SCU_b, |Da-Db|, n
-        for b in _chunks(data.unlabelled, list(range(ctx.rank, len(data.unlabelled), ctx.world)), batch_size):
-            r = _predict(model, kind, b['left'].to(dev, dt), b['right'].to(dev, dt))
-            kb = r['conf'].flatten(1).mean(1).double().cpu()
-            ka = r['conf_a'].flatten(1).mean(1).double().cpu()
-            kbb = r['conf_b'].flatten(1).mean(1).double().cpu() if 'conf_b' in r else ka
-            dd = (r['disp_a'] - r['disp_b']).abs().flatten(1).mean(1).double().cpu() if 'disp_b' in r else torch.zeros_like(ka)
-            acc += torch.stack([kb.sum(), ka.sum(), kbb.sum(), dd.sum(), torch.tensor(float(len(kb)), dtype=torch.float64)])
-        acc = _allreduce_sum(acc, ctx)
-        out.update(scu=acc[0].item(), scu_a=acc[1].item(), scu_b=acc[2].item(), unl_n=int(acc[4].item()),
-                   mean_conf=acc[0].item() / max(acc[4].item(), 1))
-        if kind == 'dual': out['disagreement'] = acc[3].item() / max(acc[4].item(), 1)
+# %% ../nbs/10_training.ipynb #9dfaadf0
+def _val_scores(model, kind, data: RunData, cfg: Config, ctx: DistContext, batch_size, dt) -> dict:
+    "Validation EPE / >3px of the predicted disparity, summed over all processes' samples."
+    dev = ctx.device
+    acc = torch.zeros(3, dtype=torch.float64)                          # EPE sum, bad3 sum, n
+    for b in _chunks(data.val, list(range(ctx.rank, len(data.val), ctx.world)), batch_size):
+        r = _predict(model, kind, b['left'].to(dev, dt), b['right'].to(dev, dt))
+        keep = gt_valid(b['disp'], cfg.max_disp, b.get('valid'))
+        for i in range(len(b['disp'])):
+            epe, bad = _metrics(r['disp'][i].double().cpu(), b['disp'][i].double(), keep[i])
+            if math.isfinite(epe): acc += torch.tensor([epe, bad, 1.0], dtype=torch.float64)
+    acc = _allreduce_sum(acc, ctx)
+    n = max(acc[2].item(), 1)
+    return dict(val_epe=acc[0].item() / n, val_bad3=acc[1].item() / n, val_n=int(acc[2].item()))
+
+# %% ../nbs/10_training.ipynb #e8d2b524
+def _unlabelled_scores(model, kind, data: RunData, ctx: DistContext, batch_size, dt) -> dict:
+    "SCU, per-branch SCU, mean confidence and disagreement on the unlabelled set (all processes)."
+    dev, unl = ctx.device, data.unlabelled
+    mean = lambda x: x.flatten(1).mean(1).double().cpu()               # per-sample mean
+    acc = torch.zeros(5, dtype=torch.float64)            # SCU, SCU_a, SCU_b, |Da-Db|, n
+    for b in _chunks(unl, list(range(ctx.rank, len(unl), ctx.world)), batch_size):
+        r = _predict(model, kind, b['left'].to(dev, dt), b['right'].to(dev, dt))
+        kb, ka = mean(r['conf']), mean(r['conf_a'])
+        kbb = mean(r['conf_b']) if 'conf_b' in r else ka
+        dd = mean((r['disp_a'] - r['disp_b']).abs()) if 'disp_b' in r else torch.zeros_like(ka)
+        cnt = torch.tensor(float(len(kb)), dtype=torch.float64)
+        acc += torch.stack([kb.sum(), ka.sum(), kbb.sum(), dd.sum(), cnt])
+    acc = _allreduce_sum(acc, ctx)
+    out = dict(scu=acc[0].item(), scu_a=acc[1].item(), scu_b=acc[2].item(),
+               unl_n=int(acc[4].item()), mean_conf=acc[0].item() / max(acc[4].item(), 1))
+    if kind == 'dual': out['disagreement'] = acc[3].item() / max(acc[4].item(), 1)
     return out
 
-# %% ../nbs/10_training.ipynb #355f9261
+# %% ../nbs/10_training.ipynb #677a177c
+@torch.no_grad()
+def evaluate(model, kind: str, data: RunData, cfg: Config, ctx: DistContext = None,
+             batch_size: int = 4) -> dict:
+    ("Validation EPE / >3px of the predicted disparity; SCU, per-branch SCU and disagreement on "
+     "the unlabelled set.")
+    ctx = ctx or DistContext()
+    dt = next(model.parameters()).dtype
+    out = {}
+    if data.val is not None:
+        out.update(_val_scores(model, kind, data, cfg, ctx, batch_size, dt))
+    if data.unlabelled is not None and kind != 'denet':
+        out.update(_unlabelled_scores(model, kind, data, ctx, batch_size, dt))
+    return out
+
+# %% ../nbs/10_training.ipynb #eb7b50aa
 def _record(losses: dict, terms: dict, ctx: DistContext) -> dict:
     "A step's log record, averaged over processes: terms and 'loss'; or {'_bad': (name, value)}."
     names, keys = list(losses), list(terms)
@@ -272,13 +307,14 @@ def _record(losses: dict, terms: dict, ctx: DistContext) -> dict:
     rec['loss'] = vals[0] + (sum(vals[1:len(names)]) / u if u else 0.0)
     return rec
 
+# %% ../nbs/10_training.ipynb #a33770b9
 class Trainer:
     "Runs the stages of one training run into `out` (see `train`); plumbing from `bsdual.engine`."
     def __init__(self, cfg: Config, out, data: RunData, run: dict, ctx: DistContext,
                  progress: bool = True, dtype=torch.float32, debug_nonfinite: bool = False):
         self.cfg, self.out, self.data, self.run, self.ctx = cfg, Path(out), data, run, ctx
         self.dtype, self.debug_nonfinite, self.first_nonfinite = dtype, debug_nonfinite, None
-        self.teachers = None                                          # teacher = ema: the semi stage's
+        self.teachers = None                                   # teacher = ema: the semi stage's
         self.ckdir = self.out / 'checkpoints'
         self.progress_bar = progress and ctx.main
         self.precision = resolve_precision(cfg.precision, ctx.device, dtype, cfg)   # lesson 91
@@ -302,179 +338,295 @@ class Trainer:
         sched = torch.optim.lr_scheduler.LambdaLR(opt, halving)
         return opt, sched, self.precision.grad_scaler()
 
-    def steps_per_epoch(self, stage: str) -> int:
-        "Optimiser steps per epoch: one pass over the pre-training / labelled / unlabelled set."
-        B = self.cfg.batch_size
-        if stage == 'pretrain': return max(1, len(self.data.pretrain) // B)
-        if stage == 'warmup': return max(1, len(self.data.labelled) // B)
-        return max(1, len(self.data.unlabelled) // (B * self.cfg.unlabelled_per_labelled))
+# %% ../nbs/10_training.ipynb #f3031707
+def _steps_per_epoch(self: Trainer, stage: str) -> int:
+    "Optimiser steps per epoch: one pass over the pre-training / labelled / unlabelled set."
+    B = self.cfg.batch_size
+    if stage == 'pretrain': return max(1, len(self.data.pretrain) // B)
+    if stage == 'warmup': return max(1, len(self.data.labelled) // B)
+    return max(1, len(self.data.unlabelled) // (B * self.cfg.unlabelled_per_labelled))
 
-    def streams(self, stage: str) -> dict:
-        "The augmented datasets and index streams a stage reads."
-        cfg, sid = self.cfg, _STAGE_ID[stage]
-        aug = lambda ds, k: AugmentedDataset(ds, cfg, seed=_mix(cfg.seed, sid, k) % (2 ** 31))
-        lab = self.data.pretrain if stage == 'pretrain' else self.data.labelled
-        s = {'lab': (IndexStream(len(lab), cfg.seed, sid, 0, stage), aug(lab, 0))}
-        if stage == 'semi':
-            unl = self.data.unlabelled
-            s['unl'] = (IndexStream(len(unl), cfg.seed, sid, 1, stage), aug(unl, 1))
-        return s
+Trainer.steps_per_epoch = _steps_per_epoch
 
-    def batches(self, stage: str, streams: dict, first: int, last: int):
-        "Yield (labelled batch, [unlabelled batches]) for the stage steps first .. last-1."
-        B, u, c = self.cfg.batch_size, self.cfg.unlabelled_per_labelled, self.cfg
-        load = lambda s, keys: shard_loader(streams[s][1], keys, self.ctx, B, c.num_workers)
-        lab = load('lab', [streams['lab'][0].take(t * B, B) for t in range(first, last)])
-        if stage != 'semi':
-            for x in lab: yield x, []
-            return
-        take = streams['unl'][0].take
-        keys = [take((t * u + j) * B, B) for t in range(first, last) for j in range(u)]
-        unl = iter(load('unl', keys))
-        for x in lab: yield x, [next(unl) for _ in range(u)]
+# %% ../nbs/10_training.ipynb #280d8cf3
+def _streams(self: Trainer, stage: str) -> dict:
+    "The augmented datasets and index streams a stage reads."
+    cfg, sid = self.cfg, _STAGE_ID[stage]
+    aug = lambda ds, k: AugmentedDataset(ds, cfg, seed=_mix(cfg.seed, sid, k) % (2 ** 31))
+    lab = self.data.pretrain if stage == 'pretrain' else self.data.labelled
+    s = {'lab': (IndexStream(len(lab), cfg.seed, sid, 0, stage), aug(lab, 0))}
+    if stage == 'semi':
+        unl = self.data.unlabelled
+        s['unl'] = (IndexStream(len(unl), cfg.seed, sid, 1, stage), aug(unl, 1))
+    return s
 
-    def step(self, stage, kind, model, opt, scaler, lab, unl) -> dict:
-        "One optimiser step's gradients (not yet applied), by `warmup_step` / `semi_step`; its log."
-        opt.zero_grad(set_to_none=True)
-        net, run = self.ddp or model, StepRunner(self.precision, scaler, self.ddp)
-        to = lambda b: to_device(b, self.ctx.device, self.dtype)
-        lab, unl = to(lab), [to(b) for b in unl]
-        watch = FirstNonFinite() if self.debug_nonfinite else contextlib.nullcontext()
-        try:
-            with watch:                                       # --debug-nonfinite: every operator
-                if stage == 'semi': losses, terms = semi_step(net, lab, unl, self.cfg, run, self.teachers)
-                else: losses, terms = warmup_step(net, lab, self.cfg, kind, run)
-            rec = _record(losses, terms, self.ctx)
-            bad = None if '_bad' in rec or scaler.is_enabled() else nonfinite_grad(model)
-            if bad: rec = {'_bad': (f'of {bad}', 'nan', 'gradient')}
-        except NonFiniteValue as e:                           # a NaN D or K, before the losses
-            rec = {'_bad': (e.term, e.value, e.what)}
-        self.first_nonfinite = getattr(watch, 'first', None)
-        return rec
+Trainer.streams = _streams
 
-    def checkpoint(self, kind, model, opt, sched, scaler, progress: dict, stage_file=None):
-        "Write last.pt (and `stage_file`) atomically on process 0, then log it."
-        if self.ctx.main:
-            p = {**progress, 'global_step': self.global_step}
-            ck = checkpoint_dict(kind, self.cfg, model, opt, sched, scaler, p, self.run,
-                                 self.log.tell(), self.history)
-            if self.teachers: ck['teachers'] = [cpu_state_dict(t) for t in self.teachers]
-            save_checkpoint(self.ckdir, ck, stage_file)
-            last = str(self.ckdir / 'last.pt')
-            self.log.write('checkpoint', path=last, global_step=self.global_step, **progress)
-        barrier(self.ctx)
+# %% ../nbs/10_training.ipynb #d7f2ab7a
+def _batches(self: Trainer, stage: str, streams: dict, first: int, last: int):
+    "Yield (labelled batch, [unlabelled batches]) for the stage steps first .. last-1."
+    B, u, c = self.cfg.batch_size, self.cfg.unlabelled_per_labelled, self.cfg
+    load = lambda s, keys: shard_loader(streams[s][1], keys, self.ctx, B, c.num_workers)
+    lab = load('lab', [streams['lab'][0].take(t * B, B) for t in range(first, last)])
+    if stage != 'semi':
+        for x in lab: yield x, []
+        return
+    take = streams['unl'][0].take
+    keys = [take((t * u + j) * B, B) for t in range(first, last) for j in range(u)]
+    unl = iter(load('unl', keys))
+    for x in lab: yield x, [next(unl) for _ in range(u)]
 
-    def make_teachers(self, stage, kind, model, resume_ck=None):
-        "teacher = ema, semi stage: EMA copies of both branches (from the checkpoint on resume)."
-        c = self.cfg
-        if not (stage == 'semi' and kind == 'dual' and c.teacher == 'ema' and (c.aps or c.acs)):
-            return None
-        ts = [copy.deepcopy(b).requires_grad_(False) for b in (model.a, model.b)]
-        for t, sd in zip(ts, (resume_ck or {}).get('teachers', [])): t.load_state_dict(sd)
-        return ts
+Trainer.batches = _batches
 
-    def _stop(self, rec, stage, epoch, k):
-        "Log a non-finite loss, output or gradient; raise NonFiniteLossError (before Adam's step)."
-        name, v, what = (*rec['_bad'], 'loss')[:3]
-        last = self.ckdir / 'last.pt'
-        g = self.global_step
-        first = ''
-        if self.debug_nonfinite:
-            first = (f' First non-finite value: {self.first_nonfinite}.' if self.first_nonfinite
-                     else ' No operator of this step produced it (its input was non-finite).')
-        if self.log:
-            self.log.write('nan', stage=stage, epoch=epoch, step=k, global_step=g, loss=name,
-                           what=what, value=str(v), first=self.first_nonfinite)
-        raise NonFiniteLossError(f'non-finite {what} {name} = {v} in stage {stage!r}, epoch {epoch}, '
-                                 f'step {k} (global step {g}); stopped before the optimiser step. '
-                                 + (f'Last good checkpoint: {last}' if last.exists()
-                                    else 'No checkpoint was written yet.') + first)
+# %% ../nbs/10_training.ipynb #b3c8305f
+def _step(self: Trainer, stage, kind, model, opt, scaler, lab, unl) -> dict:
+    "One optimiser step's gradients (not yet applied), by `warmup_step` / `semi_step`; its log."
+    opt.zero_grad(set_to_none=True)
+    net, run = self.ddp or model, StepRunner(self.precision, scaler, self.ddp)
+    to = lambda b: to_device(b, self.ctx.device, self.dtype)
+    lab, unl = to(lab), [to(b) for b in unl]
+    watch = FirstNonFinite() if self.debug_nonfinite else contextlib.nullcontext()
+    try:
+        with watch:                                       # --debug-nonfinite: every operator
+            if stage == 'semi':
+                losses, terms = semi_step(net, lab, unl, self.cfg, run, self.teachers)
+            else: losses, terms = warmup_step(net, lab, self.cfg, kind, run)
+        rec = _record(losses, terms, self.ctx)
+        bad = None if '_bad' in rec or scaler.is_enabled() else nonfinite_grad(model)
+        if bad: rec = {'_bad': (f'of {bad}', 'nan', 'gradient')}
+    except NonFiniteValue as e:                           # a NaN D or K, before the losses
+        rec = {'_bad': (e.term, e.value, e.what)}
+    self.first_nonfinite = getattr(watch, 'first', None)
+    return rec
 
-    def run_stage(self, stage: str, model: nn.Module, resume_ck: dict | None = None) -> nn.Module:
-        "Train `model` through `stage` (from a checkpoint of that stage when `resume_ck` is given)."
-        cfg, kind = self.cfg, _kind(stage, self.run['single'])
-        epochs = {'pretrain': cfg.pretrain_epochs, 'warmup': cfg.warmup_epochs,
-                  'semi': cfg.semi_epochs}[stage]
-        spe, at = self.steps_per_epoch(stage), lambda **p: {'stage': stage, **p}
-        opt, sched, scaler = self.make_optim(model, epochs * spe)
-        e0, k0 = restore_optim(opt, sched, scaler, resume_ck) if resume_ck is not None else (0, 0)
-        self.teachers = self.make_teachers(stage, kind, model, resume_ck)
-        streams = self.streams(stage)
-        for epoch in range(e0, epochs):
-            first = k0 if epoch == e0 else 0
-            bar = progress_bar(self.progress_bar, spe, first, f'{stage} {epoch + 1}/{epochs}')
-            batches = self.batches(stage, streams, epoch * spe + first, (epoch + 1) * spe)
-            for k, (lab, unl) in enumerate(batches, start=first):
-                rec = self.step(stage, kind, model, opt, scaler, lab, unl)
-                if '_bad' in rec:
-                    if bar: bar.close()
-                    self._stop(rec, stage, epoch, k)
-                lr = opt.param_groups[0]['lr']                      # the lr this step uses
-                scaler.step(opt); scaler.update(); sched.step()
-                if self.teachers: ema_update(self.teachers, (model.a, model.b), cfg.ema_decay)
-                self.global_step += 1
-                if self.log:
-                    g = self.global_step
-                    self.log.write('step', **at(epoch=epoch, step=k, global_step=g, lr=lr), **rec)
-                if bar: bar.update(1); bar.set_postfix(loss=f"{rec['loss']:.3f}")
-                if self.global_step % cfg.checkpoint_every == 0:
-                    self.checkpoint(kind, model, opt, sched, scaler,
-                                    at(stage_done=False, epoch=epoch, step=k + 1))
+Trainer.step = _step
+
+# %% ../nbs/10_training.ipynb #95af5f77
+def _checkpoint(self: Trainer, kind, model, opt, sched, scaler, progress: dict, stage_file=None):
+    "Write last.pt (and `stage_file`) atomically on process 0, then log it."
+    if self.ctx.main:
+        p = {**progress, 'global_step': self.global_step}
+        ck = checkpoint_dict(kind, self.cfg, model, opt, sched, scaler, p, self.run,
+                             self.log.tell(), self.history)
+        if self.teachers: ck['teachers'] = [cpu_state_dict(t) for t in self.teachers]
+        save_checkpoint(self.ckdir, ck, stage_file)
+        last = str(self.ckdir / 'last.pt')
+        self.log.write('checkpoint', path=last, global_step=self.global_step, **progress)
+    barrier(self.ctx)
+
+Trainer.checkpoint = _checkpoint
+
+# %% ../nbs/10_training.ipynb #3101cf61
+def _make_teachers(self: Trainer, stage, kind, model, resume_ck=None):
+    "teacher = ema, semi stage: EMA copies of both branches (from the checkpoint on resume)."
+    c = self.cfg
+    if not (stage == 'semi' and kind == 'dual' and c.teacher == 'ema' and (c.aps or c.acs)):
+        return None
+    ts = [copy.deepcopy(b).requires_grad_(False) for b in (model.a, model.b)]
+    for t, sd in zip(ts, (resume_ck or {}).get('teachers', [])): t.load_state_dict(sd)
+    return ts
+
+Trainer.make_teachers = _make_teachers
+
+# %% ../nbs/10_training.ipynb #d289b526
+def _stop(self: Trainer, rec, stage, epoch, k):
+    "Log a non-finite loss, output or gradient; raise NonFiniteLossError (before Adam's step)."
+    name, v, what = (*rec['_bad'], 'loss')[:3]
+    last = self.ckdir / 'last.pt'
+    g = self.global_step
+    first = ''
+    if self.debug_nonfinite:
+        first = (f' First non-finite value: {self.first_nonfinite}.' if self.first_nonfinite
+                 else ' No operator of this step produced it (its input was non-finite).')
+    if self.log:
+        self.log.write('nan', stage=stage, epoch=epoch, step=k, global_step=g, loss=name,
+                       what=what, value=str(v), first=self.first_nonfinite)
+    raise NonFiniteLossError(f'non-finite {what} {name} = {v} in stage {stage!r}, epoch {epoch}, '
+                             f'step {k} (global step {g}); stopped before the optimiser step. '
+                             + (f'Last good checkpoint: {last}' if last.exists()
+                                else 'No checkpoint was written yet.') + first)
+
+Trainer._stop = _stop
+
+# %% ../nbs/10_training.ipynb #5e8b1342
+def _run_epoch(self: Trainer, stage, kind, model, optim, streams, epoch, epochs, spe, first):
+    "The steps `first` .. `spe`-1 of epoch `epoch` of `stage`: applied, logged, checkpointed."
+    opt, sched, scaler = optim
+    at = lambda **p: {'stage': stage, **p}
+    bar = progress_bar(self.progress_bar, spe, first, f'{stage} {epoch + 1}/{epochs}')
+    batches = self.batches(stage, streams, epoch * spe + first, (epoch + 1) * spe)
+    for k, (lab, unl) in enumerate(batches, start=first):
+        rec = self.step(stage, kind, model, opt, scaler, lab, unl)
+        if '_bad' in rec:
             if bar: bar.close()
-            every = cfg.val_every or max(1, epochs // 10)          # val_every 0: ~10 a stage
-            if (epoch + 1) % every == 0 or epoch + 1 == epochs:
-                with self.precision.autocast(): ev = evaluate(model, kind, self.data, cfg, self.ctx)
-                rec = {'stage': stage, 'epoch': epoch, 'global_step': self.global_step, **ev}
-                self.history.append(rec)
-                if self.log: self.log.write('epoch', **rec)
-        self.teachers = None
-        done = at(stage_done=True, epoch=epochs, step=0)
-        self.checkpoint(kind, model, None, None, None, done, f'{stage}.pt')
-        if self.log: self.log.write('stage_end', stage=stage, global_step=self.global_step)
-        return model
+            self._stop(rec, stage, epoch, k)
+        lr = opt.param_groups[0]['lr']                      # the lr this step uses
+        scaler.step(opt); scaler.update(); sched.step()
+        if self.teachers: ema_update(self.teachers, (model.a, model.b), self.cfg.ema_decay)
+        self.global_step += 1
+        if self.log:
+            g = self.global_step
+            self.log.write('step', **at(epoch=epoch, step=k, global_step=g, lr=lr), **rec)
+        if bar: bar.update(1); bar.set_postfix(loss=f"{rec['loss']:.3f}")
+        if self.global_step % self.cfg.checkpoint_every == 0:
+            self.checkpoint(kind, model, opt, sched, scaler,
+                            at(stage_done=False, epoch=epoch, step=k + 1))
+    if bar: bar.close()
+
+Trainer._run_epoch = _run_epoch
+
+# %% ../nbs/10_training.ipynb #97c1d033
+def _validate(self: Trainer, stage, kind, model, epoch, epochs):
+    "Evaluate after epoch `epoch` of `stage` when it is due; the record to the history and log."
+    every = self.cfg.val_every or max(1, epochs // 10)          # val_every 0: ~10 a stage
+    if (epoch + 1) % every == 0 or epoch + 1 == epochs:
+        with self.precision.autocast(): ev = evaluate(model, kind, self.data, self.cfg, self.ctx)
+        rec = {'stage': stage, 'epoch': epoch, 'global_step': self.global_step, **ev}
+        self.history.append(rec)
+        if self.log: self.log.write('epoch', **rec)
+
+Trainer._validate = _validate
+
+# %% ../nbs/10_training.ipynb #2a8c7c23
+def _run_stage(self: Trainer, stage: str, model: nn.Module,
+               resume_ck: dict | None = None) -> nn.Module:
+    "Train `model` through `stage` (from a checkpoint of that stage when `resume_ck` is given)."
+    cfg, kind = self.cfg, _kind(stage, self.run['single'])
+    epochs = {'pretrain': cfg.pretrain_epochs, 'warmup': cfg.warmup_epochs,
+              'semi': cfg.semi_epochs}[stage]
+    spe, at = self.steps_per_epoch(stage), lambda **p: {'stage': stage, **p}
+    optim = opt, sched, scaler = self.make_optim(model, epochs * spe)
+    e0, k0 = restore_optim(opt, sched, scaler, resume_ck) if resume_ck is not None else (0, 0)
+    self.teachers = self.make_teachers(stage, kind, model, resume_ck)
+    streams = self.streams(stage)
+    for epoch in range(e0, epochs):
+        first = k0 if epoch == e0 else 0
+        self._run_epoch(stage, kind, model, optim, streams, epoch, epochs, spe, first)
+        self._validate(stage, kind, model, epoch, epochs)
+    self.teachers = None
+    done = at(stage_done=True, epoch=epochs, step=0)
+    self.checkpoint(kind, model, None, None, None, done, f'{stage}.pt')
+    if self.log: self.log.write('stage_end', stage=stage, global_step=self.global_step)
+    return model
+
+Trainer.run_stage = _run_stage
 
 # %% ../nbs/10_training.ipynb #caba5d38
-def train(cfg: Config, out, data: str = 'synthetic', root=None, unlabelled_root=None, stages=STAGES,
-          single: bool = False, resume: bool = False, init=None, device=None, pretrain_data: str = 'synthetic',
-          pretrain_root=None, seeds=None, progress: bool = True, val_split='auto', fold=None, dtype=torch.float32,
+def _run_record(data, root, unlabelled_root, pretrain_data, pretrain_root, stages, single, seeds,
+                init, val_split, fold, world, unlabelled_data=None, unlabelled_kw=None) -> dict:
+    "The run's settings as the log and the checkpoints record them (paths as strings)."
+    path = lambda p: None if p is None else str(p)
+    run = {'data': data, 'root': path(root), 'unlabelled_root': path(unlabelled_root),
+           'pretrain_data': pretrain_data, 'pretrain_root': path(pretrain_root),
+           'stages': list(stages), 'single': bool(single), 'seeds': list(seeds),
+           'init': path(init), 'val_split': val_split, 'fold': fold, 'world': world}
+    if unlabelled_data is not None or unlabelled_kw:           # another kind of unlabelled data
+        run.update(unlabelled_data=unlabelled_data, unlabelled_kw=dict(unlabelled_kw or {}))
+    return run
+
+# %% ../nbs/10_training.ipynb #0cdafd03
+def _load_init(cfg: Config, stages, init):
+    "The `init` checkpoint (None without one), checked by the architectures of the run."
+    init_ck = load_checkpoint(init) if init is not None else None
+    init_arch = init_ck['config'].get('arch', 'bsdual') if init_ck is not None else 'bsdual'
+    for arch in sorted({cfg.arch, init_arch} - {'bsdual'}):   # e.g. the authors' (lesson 17)
+        from bsdual.config import arch_module
+        arch_module(arch).check_run(cfg, stages, init_ck, init)
+    return init_ck
+
+# %% ../nbs/10_training.ipynb #019108f7
+def _resume_checkpoint(out: Path, cfg: Config, run: dict, resume: bool):
+    "With `resume`: OUT/checkpoints/last.pt, checked against `cfg` and `run`; else None."
+    last = out / 'checkpoints' / 'last.pt'
+    if resume:
+        if not last.is_file():
+            raise TrainSetupError(f'--resume: nothing to resume, {last} does not exist')
+        ck = load_checkpoint(last)
+        check_resume(ck, cfg, run, last)
+        return ck
+    if (out / 'log.jsonl').exists() or last.exists():
+        raise TrainSetupError(f'--out {out}: already holds a run (log.jsonl / checkpoints); pass '
+                              '--resume to continue it or choose a new folder')
+    return None
+
+# %% ../nbs/10_training.ipynb #7ef64ae7
+def train(cfg: Config, out, data: str = 'synthetic', root=None, unlabelled_root=None,
+          stages=STAGES, single: bool = False, resume: bool = False, init=None, device=None,
+          pretrain_data: str = 'synthetic', pretrain_root=None, seeds=None,
+          progress: bool = True, val_split='auto', fold=None, dtype=torch.float32,
           unlabelled_data=None, unlabelled_kw=None, debug_nonfinite: bool = False) -> dict:
-    "Run the protocol's `stages` into the folder `out`; returns {'model', 'log', 'history', 'global_step'}."
+    ("Run the protocol's `stages` into the folder `out`; returns {'model', 'log', 'history', "
+     "'global_step'}.")
     stages = parse_stages(stages, single)
     seeds = branch_seeds(cfg.seed) if seeds is None else tuple(int(s) for s in seeds)
-    if len(seeds) != 2 or seeds[0] == seeds[1]: raise TrainSetupError(f'--seeds: need two different integers, got {seeds}')
+    if len(seeds) != 2 or seeds[0] == seeds[1]:
+        raise TrainSetupError(f'--seeds: need two different integers, got {seeds}')
     out = Path(out)
     ctx = setup_distributed(device)
     try:
         resolve_precision(cfg.precision, ctx.device, dtype, cfg)     # impossible: one clear error
         if cfg.batch_size % ctx.world:
-            raise TrainSetupError(f'batch_size {cfg.batch_size} is not divisible by the {ctx.world} processes (each takes batch_size / N)')
-        run = {'data': data, 'root': None if root is None else str(root), 'unlabelled_root': None if unlabelled_root is None else str(unlabelled_root),
-               'pretrain_data': pretrain_data, 'pretrain_root': None if pretrain_root is None else str(pretrain_root),
-               'stages': list(stages), 'single': bool(single), 'seeds': list(seeds), 'init': None if init is None else str(init),
-               'val_split': val_split, 'fold': fold, 'world': ctx.world}
-        if unlabelled_data is not None or unlabelled_kw:           # another kind of unlabelled data
-            run.update(unlabelled_data=unlabelled_data, unlabelled_kw=dict(unlabelled_kw or {}))
-        rd = make_data(cfg, stages, data, root, unlabelled_root, pretrain_data, pretrain_root, val_split, fold,
-                       unlabelled_data, unlabelled_kw)
-        init_ck = load_checkpoint(init) if init is not None else None
-        init_arch = init_ck['config'].get('arch', 'bsdual') if init_ck is not None else 'bsdual'
-        for arch in sorted({cfg.arch, init_arch} - {'bsdual'}):      # e.g. the authors' release (lesson 17)
-            from bsdual.config import arch_module
-            arch_module(arch).check_run(cfg, stages, init_ck, init)
-        last = out / 'checkpoints' / 'last.pt'
-        ck = None
-        if resume:
-            if not last.is_file(): raise TrainSetupError(f'--resume: nothing to resume, {last} does not exist')
-            ck = load_checkpoint(last)
-            check_resume(ck, cfg, run, last)
-        elif (out / 'log.jsonl').exists() or last.exists():
-            raise TrainSetupError(f'--out {out}: already holds a run (log.jsonl / checkpoints); pass --resume to continue it or choose a new folder')
+            raise TrainSetupError(f'batch_size {cfg.batch_size} is not divisible by the '
+                                  f'{ctx.world} processes (each takes batch_size / N)')
+        run = _run_record(data, root, unlabelled_root, pretrain_data, pretrain_root, stages,
+                          single, seeds, init, val_split, fold, ctx.world, unlabelled_data,
+                          unlabelled_kw)
+        rd = make_data(cfg, stages, data, root, unlabelled_root, pretrain_data, pretrain_root,
+                       val_split, fold, unlabelled_data, unlabelled_kw)
+        init_ck = _load_init(cfg, stages, init)
+        ck = _resume_checkpoint(out, cfg, run, resume)
         if ctx.main: out.mkdir(parents=True, exist_ok=True)
         barrier(ctx)
         return _run(cfg, out, rd, run, ctx, stages, init_ck, ck, progress, dtype, debug_nonfinite)
     finally:
         teardown(ctx)
 
+# %% ../nbs/10_training.ipynb #d084a4e3
+def _start_or_resume(t: Trainer, cfg: Config, stages, seeds, ck):
+    "Log the start, or restore `ck`: (model, kind, index of the first stage, checkpoint of it)."
+    if ck is None:
+        t.log.write('start', config=cfg.to_dict(), run=t.run, device=str(t.ctx.device),
+                    precision=str(t.precision))
+        return None, None, 0, None
+    p = ck['progress']
+    set_rng_state(ck['rng'])
+    t.global_step, t.history = p['global_step'], list(ck['history'])
+    kind = ck['kind']
+    model = build_model(kind, cfg, seeds); model.load_state_dict(ck['model'])
+    start = stages.index(p['stage']) + (1 if p['stage_done'] else 0)
+    stage_ck = None if p['stage_done'] else ck
+    t.log.write('resume', **p)
+    return model, kind, start, stage_ck
+
+# %% ../nbs/10_training.ipynb #ce375cac
+def _stage_model(want: str, model, kind, init_ck, cfg: Config, single: bool, seeds):
+    "The model of kind `want` that starts a stage, after a `kind` model (or none) before it."
+    if want == 'denet': return build_model('denet', cfg, seeds)
+    if kind == 'denet': return from_denet(model.state_dict(), cfg, single, seeds)
+    if init_ck is not None and init_ck['kind'] == 'denet':
+        return from_denet(init_ck['model'], cfg, single, seeds)
+    if init_ck is not None and init_ck['kind'] == want:
+        model = build_model(want, cfg, seeds); model.load_state_dict(init_ck['model'])
+        return model
+    if init_ck is not None:
+        raise TrainSetupError(f"--init: a {init_ck['kind']!r} checkpoint cannot start a "
+                              f"{want!r} stage")
+    return from_denet(build_model('denet', cfg, seeds).state_dict(), cfg, single, seeds)
+
+# %% ../nbs/10_training.ipynb #28e6d3fc
+def _finish(t: Trainer, cfg: Config, out: Path, kind: str, model) -> dict:
+    "Write OUT/model.pt (process 0) and log 'done'; the result of `train`."
+    final = {'format': 'bsdual', 'kind': kind, 'config': cfg.to_dict(),
+             'model': cpu_state_dict(model), 'run': t.run, 'history': t.history,
+             'global_step': t.global_step}
+    if t.ctx.main:
+        atomic_save(final, out / 'model.pt')
+        t.log.write('done', global_step=t.global_step, model=str(out / 'model.pt'))
+    barrier(t.ctx)
+    return {'model': out / 'model.pt', 'log': out / 'log.jsonl', 'history': t.history,
+            'global_step': t.global_step}
+
+# %% ../nbs/10_training.ipynb #666db867
 def _run(cfg, out, rd, run, ctx, stages, init_ck, ck, progress, dtype, debug=False) -> dict:
     "The stage loop of `train` (after all checks)."
     t = Trainer(cfg, out, rd, run, ctx, progress, dtype, debug)
@@ -484,109 +636,142 @@ def _run(cfg, out, rd, run, ctx, stages, init_ck, ck, progress, dtype, debug=Fal
     if ck is not None and ctx.main:
         with open(out / 'log.jsonl', 'r+b') as f: f.truncate(ck['log_bytes'])
     t.log = RunLog(out / 'log.jsonl', ctx.main)
-    model, kind, start, stage_ck = None, None, 0, None
-    if ck is None:
-        t.log.write('start', config=cfg.to_dict(), run=run, device=str(ctx.device),
-                    precision=str(t.precision))
-    else:
-        p = ck['progress']
-        set_rng_state(ck['rng'])
-        t.global_step, t.history = p['global_step'], list(ck['history'])
-        kind = ck['kind']
-        model = build_model(kind, cfg, seeds); model.load_state_dict(ck['model'])
-        start = stages.index(p['stage']) + (1 if p['stage_done'] else 0)
-        stage_ck = None if p['stage_done'] else ck
-        t.log.write('resume', **p)
+    model, kind, start, stage_ck = _start_or_resume(t, cfg, stages, seeds, ck)
     try:
         for si in range(start, len(stages)):
             stage = stages[si]
             want = _kind(stage, single)
-            if model is None or kind != want:                         # build the model of this stage
-                if want == 'denet': model = build_model('denet', cfg, seeds)
-                elif kind == 'denet': model = from_denet(model.state_dict(), cfg, single, seeds)
-                elif init_ck is not None and init_ck['kind'] == 'denet': model = from_denet(init_ck['model'], cfg, single, seeds)
-                elif init_ck is not None and init_ck['kind'] == want: model = build_model(want, cfg, seeds); model.load_state_dict(init_ck['model'])
-                elif init_ck is not None: raise TrainSetupError(f"--init: a {init_ck['kind']!r} checkpoint cannot start a {want!r} stage")
-                else: model = from_denet(build_model('denet', cfg, seeds).state_dict(), cfg, single, seeds)
+            if model is None or kind != want:                 # build the model of this stage
+                model = _stage_model(want, model, kind, init_ck, cfg, single, seeds)
                 kind = want
             model = t.prepare(model)
             model = t.run_stage(stage, model, stage_ck if si == start else None)
-        final = {'format': 'bsdual', 'kind': kind, 'config': cfg.to_dict(), 'model': cpu_state_dict(model), 'run': run,
-                 'history': t.history, 'global_step': t.global_step}
-        if ctx.main:
-            atomic_save(final, out / 'model.pt')
-            t.log.write('done', global_step=t.global_step, model=str(out / 'model.pt'))
-        barrier(ctx)
-        return {'model': out / 'model.pt', 'log': out / 'log.jsonl', 'history': t.history, 'global_step': t.global_step}
+        return _finish(t, cfg, out, kind, model)
     finally:
         t.log.close()
 
-# %% ../nbs/10_training.ipynb #0cdafd03
-def train_parser() -> argparse.ArgumentParser:
-    "The argparse parser of `bsdual train`."
-    p = argparse.ArgumentParser(prog='bsdual train', formatter_class=argparse.RawDescriptionHelpFormatter,
-        description='Pre-train a DEnet, warm up two branches on labelled data, then train them semi-supervised\n'
-                    '(BSDual-CNN, Sec. III-D). Logs to OUT/log.jsonl, checkpoints to OUT/checkpoints/, final\n'
-                    'weights to OUT/model.pt. Several processes: torchrun --nproc_per_node N -m bsdual.train ...',
-        epilog='examples:\n  bsdual train --preset tiny --data synthetic --out runs/x\n'
-               '  bsdual train --preset paper-scared --data scared --root data/scared --out runs/scared\n'
-               '  bsdual train --preset tiny --stages pretrain,warmup --single --out runs/one-branch\n'
-               '  bsdual train --out runs/x --resume')
-    g = p.add_argument_group('run')
+# %% ../nbs/10_training.ipynb #ae43c046
+def _add_data_args(g):
+    "The run options of `bsdual train` that name its folder and its data."
     g.add_argument('--out', required=True, help='run folder (log.jsonl, checkpoints/, model.pt)')
-    g.add_argument('--data', default=None, choices=DATASETS, help='labelled / unlabelled / val data of warm-up and semi [default: synthetic]')
+    g.add_argument('--data', default=None, choices=DATASETS,
+                   help='labelled / unlabelled / val data of warm-up and semi [default: synthetic]')
     g.add_argument('--root', default=None, help='root folder of --data (not for synthetic)')
-    g.add_argument('--unlabelled-root', default=None, help='root folder of the unlabelled frames [default: --root]')
+    g.add_argument('--unlabelled-root', default=None,
+                   help='root folder of the unlabelled frames [default: --root]')
     g.add_argument('--unlabelled-data', default=None, choices=DATASETS,
                    help='kind of the unlabelled data, e.g. folder or video with --data synthetic '
                         '[default: --data]')
-    g.add_argument('--val-split', default=None, help="split of --data for the per-epoch validation metrics, or 'none' [default: val for synthetic, none for real data]")
-    g.add_argument('--fold', default=None, type=int, help='cross-validation fold passed to the dataset (SCARED, SERV-CT)')
-    g.add_argument('--pretrain-data', default=None, choices=('synthetic', 'sceneflow'), help='pre-training data [default: synthetic, standing in for SceneFlow]')
+    g.add_argument('--val-split', default=None,
+                   help="split of --data for the per-epoch validation metrics, or 'none' "
+                        "[default: val for synthetic, none for real data]")
+    g.add_argument('--fold', default=None, type=int,
+                   help='cross-validation fold passed to the dataset (SCARED, SERV-CT)')
+    g.add_argument('--pretrain-data', default=None, choices=('synthetic', 'sceneflow'),
+                   help='pre-training data [default: synthetic, standing in for SceneFlow]')
     g.add_argument('--pretrain-root', default=None, help='root folder of --pretrain-data sceneflow')
-    g.add_argument('--stages', default=None, help=f'comma-separated stages to run [default: {",".join(STAGES)}]')
-    g.add_argument('--single', action='store_true', default=None, help='train one supervised branch (the baseline) [stages: pretrain,warmup]')
-    g.add_argument('--init', default=None, help='checkpoint to start from when pretrain is not run (denet: copied into both branches; branch/dual: loaded)')
-    g.add_argument('--seeds', default=None, help='the two seeds of the branches\' re-initialised layers [default: 2s+1,2s+2 for --seed s]')
-    g.add_argument('--resume', action='store_true', help='continue the run in --out from checkpoints/last.pt (settings from the checkpoint)')
-    g.add_argument('--device', default=None, help='auto | cpu | cuda | cuda:N | ... [default: auto; cuda:LOCAL_RANK under torchrun]')
+
+# %% ../nbs/10_training.ipynb #370aa359
+def _add_stage_args(g):
+    "The run options of `bsdual train` that choose the stages, the start and the device."
+    g.add_argument('--stages', default=None,
+                   help=f'comma-separated stages to run [default: {",".join(STAGES)}]')
+    g.add_argument('--single', action='store_true', default=None,
+                   help='train one supervised branch (the baseline) [stages: pretrain,warmup]')
+    g.add_argument('--init', default=None,
+                   help='checkpoint to start from when pretrain is not run (denet: copied into '
+                        'both branches; branch/dual: loaded)')
+    g.add_argument('--seeds', default=None,
+                   help='the two seeds of the branches\' re-initialised layers '
+                        '[default: 2s+1,2s+2 for --seed s]')
+    g.add_argument('--resume', action='store_true',
+                   help='continue the run in --out from checkpoints/last.pt (settings from the '
+                        'checkpoint)')
+    g.add_argument('--device', default=None,
+                   help='auto | cpu | cuda | cuda:N | ... [default: auto; cuda:LOCAL_RANK under '
+                        'torchrun]')
     g.add_argument('--no-progress', action='store_true', help='no tqdm progress bars')
     g.add_argument('--debug-nonfinite', action='store_true',
                    help='on a NaN/inf stop, name the first operator that produced it (slow)')
+
+# %% ../nbs/10_training.ipynb #b19abf1d
+def train_parser() -> argparse.ArgumentParser:
+    "The argparse parser of `bsdual train`."
+    p = argparse.ArgumentParser(
+        prog='bsdual train', formatter_class=argparse.RawDescriptionHelpFormatter,
+        description='Pre-train a DEnet, warm up two branches on labelled data, then train them '
+                    'semi-supervised\n'
+                    '(BSDual-CNN, Sec. III-D). Logs to OUT/log.jsonl, checkpoints to '
+                    'OUT/checkpoints/, final\n'
+                    'weights to OUT/model.pt. Several processes: torchrun --nproc_per_node N -m '
+                    'bsdual.train ...',
+        epilog='examples:\n  bsdual train --preset tiny --data synthetic --out runs/x\n'
+               '  bsdual train --preset paper-scared --data scared --root data/scared '
+               '--out runs/scared\n'
+               '  bsdual train --preset tiny --stages pretrain,warmup --single '
+               '--out runs/one-branch\n'
+               '  bsdual train --out runs/x --resume')
+    g = p.add_argument_group('run')
+    _add_data_args(g)
+    _add_stage_args(g)
     add_config_args(p)
     return p
 
-_RUN_DEFAULTS = {'data': 'synthetic', 'root': None, 'unlabelled_root': None, 'pretrain_data': 'synthetic', 'pretrain_root': None,
-                 'stages': ','.join(STAGES), 'single': False, 'seeds': None, 'init': None, 'val_split': 'auto', 'fold': None,
-                 'unlabelled_data': None}
+# %% ../nbs/10_training.ipynb #ba000fad
+def _main_config(a, argv) -> tuple:
+    "The run's Config and, with --resume, the checkpoint it continues (else None)."
+    saved = None
+    if a.resume:
+        last = Path(a.out) / 'checkpoints' / 'last.pt'
+        if not last.is_file():
+            raise TrainSetupError(f'--resume: nothing to resume, {last} does not exist')
+        saved = load_checkpoint(last)
+    if saved is not None and not any(x == '--preset' or x.startswith('--preset=') for x in argv):
+        cfg = Config.from_dict(saved['config'], f'{last}').replace(**overrides_from_args(a))
+    else: cfg = config_from_args(a)
+    return cfg, saved
 
+# %% ../nbs/10_training.ipynb #0abc3651
+_RUN_DEFAULTS = {'data': 'synthetic', 'root': None, 'unlabelled_root': None,
+                 'pretrain_data': 'synthetic', 'pretrain_root': None,
+                 'stages': ','.join(STAGES), 'single': False, 'seeds': None, 'init': None,
+                 'val_split': 'auto', 'fold': None, 'unlabelled_data': None}
+
+def _main_run(a, saved) -> tuple:
+    "The run options (given, else the resumed run's, else the defaults) and the seeds, checked."
+    run = {k: (getattr(a, k) if getattr(a, k) is not None else
+               (saved['run'].get(k) if saved else d)) for k, d in _RUN_DEFAULTS.items()}
+    if a.single and a.stages is None and saved is None:
+        run['stages'] = 'pretrain,warmup'                              # the baseline's stages
+    if isinstance(run['stages'], list): run['stages'] = ','.join(run['stages'])
+    if isinstance(run['seeds'], list): run['seeds'] = ','.join(map(str, run['seeds']))
+    try:
+        seeds = (None if run['seeds'] is None
+                 else tuple(int(s) for s in str(run['seeds']).split(',')))
+    except ValueError:
+        raise TrainSetupError(f'--seeds: expected two integers like 1,2, got '
+                              f'{run["seeds"]!r}') from None
+    for k in ('root', 'unlabelled_root', 'pretrain_root', 'init'):
+        if run[k] is not None and not Path(run[k]).exists():
+            raise FileNotFoundError(f'--{k.replace("_", "-")}: {run[k]} does not exist')
+    return run, seeds
+
+# %% ../nbs/10_training.ipynb #40a92a8b
 def train_main(argv=None) -> int:
     "`bsdual train ...`: parse, check, train; returns the exit status."
     argv = list(sys.argv[1:] if argv is None else argv)
     p = train_parser()
     a = p.parse_args(argv)
     try:
-        saved = None
-        if a.resume:
-            last = Path(a.out) / 'checkpoints' / 'last.pt'
-            if not last.is_file(): raise TrainSetupError(f'--resume: nothing to resume, {last} does not exist')
-            saved = load_checkpoint(last)
-        if saved is not None and not any(x == '--preset' or x.startswith('--preset=') for x in argv):
-            cfg = Config.from_dict(saved['config'], f'{last}').replace(**overrides_from_args(a))
-        else: cfg = config_from_args(a)
-        run = {k: (getattr(a, k) if getattr(a, k) is not None else (saved['run'].get(k) if saved else d)) for k, d in _RUN_DEFAULTS.items()}
-        if a.single and a.stages is None and saved is None: run['stages'] = 'pretrain,warmup'     # the baseline's stages
-        if isinstance(run['stages'], list): run['stages'] = ','.join(run['stages'])
-        if isinstance(run['seeds'], list): run['seeds'] = ','.join(map(str, run['seeds']))
-        try: seeds = None if run['seeds'] is None else tuple(int(s) for s in str(run['seeds']).split(','))
-        except ValueError: raise TrainSetupError(f'--seeds: expected two integers like 1,2, got {run["seeds"]!r}') from None
-        for k in ('root', 'unlabelled_root', 'pretrain_root', 'init'):
-            if run[k] is not None and not Path(run[k]).exists(): raise FileNotFoundError(f'--{k.replace("_", "-")}: {run[k]} does not exist')
-        res = train(cfg, a.out, data=run['data'], root=run['root'], unlabelled_root=run['unlabelled_root'], stages=run['stages'],
-                    single=bool(run['single']), resume=a.resume, init=run['init'], device=a.device, pretrain_data=run['pretrain_data'],
+        cfg, saved = _main_config(a, argv)
+        run, seeds = _main_run(a, saved)
+        res = train(cfg, a.out, data=run['data'], root=run['root'],
+                    unlabelled_root=run['unlabelled_root'], stages=run['stages'],
+                    single=bool(run['single']), resume=a.resume, init=run['init'],
+                    device=a.device, pretrain_data=run['pretrain_data'],
                     pretrain_root=run['pretrain_root'], seeds=seeds, progress=not a.no_progress,
-                    val_split=None if run['val_split'] == 'none' else run['val_split'], fold=run['fold'],
-                    unlabelled_data=run['unlabelled_data'],
+                    val_split=None if run['val_split'] == 'none' else run['val_split'],
+                    fold=run['fold'], unlabelled_data=run['unlabelled_data'],
                     unlabelled_kw=saved['run'].get('unlabelled_kw') if saved else None,
                     debug_nonfinite=a.debug_nonfinite)
     except NonFiniteLossError as e:
@@ -595,49 +780,85 @@ def train_main(argv=None) -> int:
         print(f'bsdual train: stopped: {e}', file=sys.stderr); return 4
     except (ConfigError, TrainSetupError, FileNotFoundError) as e:
         p.error(str(e))
-    if res and res['history']: print(json.dumps({'model': str(res['model']), 'final': res['history'][-1]}))
+    if res and res['history']:
+        print(json.dumps({'model': str(res['model']), 'final': res['history'][-1]}))
     return 0
 
 if __name__ == '__main__' and '__file__' in globals(): sys.exit(train_main())
 
-# %% ../nbs/10_training.ipynb #019108f7
-def plot_training(log, smooth: int = 5):
-    "Figure of a run's log (folder, path or records): losses per step, val EPE, SCU and disagreement per epoch."
-    import matplotlib.pyplot as plt
-    recs = read_log(log) if isinstance(log, (str, Path)) else list(log)
-    steps, epochs = [r for r in recs if r['event'] == 'step'], [r for r in recs if r['event'] == 'epoch']
-    fig, ax = plt.subplots(1, 4, figsize=(15, 3.1))
+# %% ../nbs/10_training.ipynb #da72a3aa
+def _legend_below(a, ncol: int = 2):
+    "The legend of `a` under its x label (constrained layout makes room for it)."
+    from matplotlib.transforms import ScaledTranslation
+    below = a.transAxes + ScaledTranslation(0, -0.5, a.figure.dpi_scale_trans)  # 0.5 in lower
+    a.legend(loc='upper center', bbox_to_anchor=(0.5, 0), bbox_transform=below, ncol=ncol,
+             frameon=False)
+
+# %% ../nbs/10_training.ipynb #218bd7dd
+def _shade_stages(ax, steps):
+    "Shade the steps of each stage on every panel of `ax`, and name the stages on the first."
     colors = {'pretrain': '#eeeeee', 'warmup': '#e3ecf7', 'semi': '#f7eadf'}
     for j, st in enumerate(STAGES):
         g = [r['global_step'] for r in steps if r['stage'] == st]
         if g:
             for a in ax: a.axvspan(min(g) - 1, max(g), color=colors[st], zorder=0)
-            ax[0].text(min(g) - 1, 0.97 - 0.07 * j, st, transform=ax[0].get_xaxis_transform(), ha='left', va='top', fontsize=7)
+            ax[0].text(min(g) - 1, 0.97 - 0.09 * j, st, transform=ax[0].get_xaxis_transform(),
+                       ha='left', va='top')
+
+# %% ../nbs/10_training.ipynb #a6a0f1b0
+def _plot_losses(a, steps, smooth: int):
+    "The losses per step on `a` (moving means of `smooth` steps; L_value of pre-training only)."
     def sm(v):
         v = np.asarray(v, float); k = max(1, min(smooth, len(v)))
         return np.convolve(v, np.ones(k) / k, mode='valid') if len(v) >= k else v
-    for key, lab in (('value', '$L_{value}$ (pre-training)'), ('full', '$L_{full,a}+L_{full,b}$'), ('self', '$L_{self}$')):
-        pts = [(r['global_step'], r[key]) for r in steps if key in r and (key != 'value' or r['stage'] == 'pretrain')]
+    for key, lab in (('value', '$L_{value}$ (pre-training)'), ('full', '$L_{full,a}+L_{full,b}$'),
+                     ('self', '$L_{self}$')):
+        pts = [(r['global_step'], r[key]) for r in steps
+               if key in r and (key != 'value' or r['stage'] == 'pretrain')]
         if len(pts) >= 1:
-            x, y = zip(*pts); ys = sm(y); ax[0].plot(np.asarray(x)[len(x) - len(ys):], ys, label=lab)
-    ax[0].set(xlabel='global step', ylabel='loss', yscale='log', title='losses per step')
-    ax[0].legend(fontsize=7)
-    for a, (keys, t) in zip(ax[1:], [(('val_epe',), 'validation EPE (px)'), (('scu', 'scu_a', 'scu_b'), 'SCU (unlabelled)'),
-                                      (('disagreement',), 'mean $|D_a - D_b|$ (px), unlabelled')]):
+            x, y = zip(*pts); ys = sm(y); a.plot(np.asarray(x)[len(x) - len(ys):], ys, label=lab)
+    a.set(xlabel='global step', ylabel='loss', yscale='log', title='losses per step')
+    _legend_below(a)
+
+# %% ../nbs/10_training.ipynb #da08bf6c
+def _plot_epochs(axes, epochs):
+    "Per epoch, one panel each: the validation EPE, the SCU (and per branch), the disagreement."
+    panels = [(('val_epe',), 'validation EPE (px)'),
+              (('scu', 'scu_a', 'scu_b'), 'SCU (unlabelled)'),
+              (('disagreement',), 'mean $|D_a - D_b|$ (px), unlabelled')]
+    for a, (keys, t) in zip(axes, panels):
         for k in keys:
             pts = [(r['global_step'], r[k]) for r in epochs if k in r]
             if pts:
-                x, y = zip(*pts); a.plot(x, y, 'o-' if k in ('val_epe', 'scu', 'disagreement') else '.--', ms=4, label=k)
+                x, y = zip(*pts)
+                a.plot(x, y, 'o-' if k in ('val_epe', 'scu', 'disagreement') else '.--', ms=4,
+                       label=k)
         a.set(xlabel='global step', title=t)
-        if len(keys) > 1: a.legend(fontsize=7)
-    fig.tight_layout()
+        if len(keys) > 1: _legend_below(a, ncol=3)
+
+# %% ../nbs/10_training.ipynb #ae6f23bc
+def plot_training(log, smooth: int = 5):
+    ("Figure of a run's log (folder, path or records): losses per step, val EPE, SCU and "
+     "disagreement per epoch.")
+    import matplotlib.pyplot as plt
+    recs = read_log(log) if isinstance(log, (str, Path)) else list(log)
+    steps = [r for r in recs if r['event'] == 'step']
+    epochs = [r for r in recs if r['event'] == 'epoch']
+    fig, ax = plt.subplots(2, 2, figsize=(9.5, 7.4), layout='constrained')
+    ax = ax.ravel()                                     # the panels, row by row
+    _shade_stages(ax, steps)
+    _plot_losses(ax[0], steps, smooth)
+    _plot_epochs(ax[1:], epochs)
     return fig
 
-# %% ../nbs/10_training.ipynb #7ef64ae7
+# %% ../nbs/10_training.ipynb #a3c8e727
 _TERMS = {'pretrain': (('value', '$\\mathcal{L}_{value}$ (Eq. 13, 4 heads)'),),
-          'warmup': (('full', '$\\mathcal{L}_{full}$ (Eq. 15)'), ('value', '$\\mathcal{L}_{value}$'),
-                     ('conf', '$\\lambda_{conf}\\mathcal{L}_{conf}$'), ('dist', '$\\mathcal{L}_{dist}$')),
-          'semi': (('full', '$\\mathcal{L}_{full}$ (labelled)'), ('aps', '$\\mathcal{L}_{APS}$ (Eq. 6)'),
+          'warmup': (('full', '$\\mathcal{L}_{full}$ (Eq. 15)'),
+                     ('value', '$\\mathcal{L}_{value}$'),
+                     ('conf', '$\\lambda_{conf}\\mathcal{L}_{conf}$'),
+                     ('dist', '$\\mathcal{L}_{dist}$')),
+          'semi': (('full', '$\\mathcal{L}_{full}$ (labelled)'),
+                   ('aps', '$\\mathcal{L}_{APS}$ (Eq. 6)'),
                    ('acs', '$\\mathcal{L}_{ACS}$ (Eq. 9)'))}
 
 def _term(r: dict, k: str, lam: float):
@@ -646,29 +867,34 @@ def _term(r: dict, k: str, lam: float):
     if f'{k}_a' not in r: return None
     return (lam if k == 'conf' else 1.0) * (r[f'{k}_a'] + r.get(f'{k}_b', 0.0))
 
+# %% ../nbs/10_training.ipynb #266d895f
 def plot_stages(log, smooth: int = 9):
-    "One panel of loss terms per stage (both branches summed), and the validation EPE of every epoch."
+    ("One panel of loss terms per stage (both branches summed), and the validation EPE of every "
+     "epoch.")
     import matplotlib.pyplot as plt
     recs = read_log(log) if isinstance(log, (str, Path)) else list(log)
     start = next((r for r in recs if r['event'] == 'start'), {})
     lam = (start.get('config') or {}).get('lambda_conf', 8.0)
-    steps, epochs = [r for r in recs if r['event'] == 'step'], [r for r in recs if r['event'] == 'epoch']
-    fig, ax = plt.subplots(1, 4, figsize=(15, 3.2))
-    k = max(1, smooth)
+    steps = [r for r in recs if r['event'] == 'step']
+    epochs = [r for r in recs if r['event'] == 'epoch']
+    fig, ax = plt.subplots(2, 2, figsize=(9.5, 7.4), layout='constrained')
+    ax, k = ax.ravel(), max(1, smooth)                   # the panels, row by row
     for a, st in zip(ax[:3], STAGES):
         rs = [r for r in steps if r['stage'] == st]
         for j, (key, lab) in enumerate(_TERMS[st]):
-            pts = [(r['global_step'], _term(r, key, lam)) for r in rs if _term(r, key, lam) is not None]
+            pts = [(r['global_step'], _term(r, key, lam)) for r in rs
+                   if _term(r, key, lam) is not None]
             if len(pts) < k: continue
             x, y = map(np.asarray, zip(*pts))
             a.plot(x, y, color=f'C{j}', alpha=0.25, lw=0.8)
-            a.plot(x[k - 1:], np.convolve(y, np.ones(k) / k, mode='valid'), color=f'C{j}', label=lab)
+            a.plot(x[k - 1:], np.convolve(y, np.ones(k) / k, mode='valid'), color=f'C{j}',
+                   label=lab)
         a.set(yscale='log', xlabel='global step', title=f'{st}: losses per step')
-        if a.has_data(): a.legend(fontsize=7)
+        if a.has_data(): _legend_below(a)
     for j, st in enumerate(STAGES):
-        pts = [(r['global_step'], r['val_epe']) for r in epochs if r['stage'] == st and 'val_epe' in r]
+        pts = [(r['global_step'], r['val_epe']) for r in epochs
+               if r['stage'] == st and 'val_epe' in r]
         if pts: ax[3].plot(*zip(*pts), 'o-', ms=3, color=f'C{j}', label=st)
     ax[3].set(xlabel='global step', ylabel='px', title='validation EPE per epoch')
-    ax[3].legend(fontsize=7)
-    fig.tight_layout()
+    _legend_below(ax[3], ncol=3)
     return fig

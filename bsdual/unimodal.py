@@ -53,9 +53,10 @@ def plot_unimodal(D: float, K: float, S: int = 48, static: bool = False, ax=None
     P = unimodal(torch.tensor([float(D)]), torch.tensor([float(K)]), S, static).squeeze(0)  # [S]
     ax.bar(range(S), P.numpy(), width=0.85, color='tab:blue')
     ax.axvline(D, color='tab:red', lw=1, ls='--', label=f'$\\hat D$ = {D:.1f}')
-    ax.set(xlim=(-0.5, S - 0.5), ylim=(0, 0.5), xlabel='disparity level s', ylabel='$\\hat P$',
-           title=f'D={D:.1f}, K={K:.2f}, rho={float(rho(torch.tensor(float(K)), static)):.2f}')
-    ax.legend(loc='upper right', fontsize=8)
+    ax.set(xlim=(-0.5, S - 0.5), ylim=(0, 0.5), xlabel='disparity level s', ylabel='$\\hat P$')
+    ax.set_title(f'D={D:.1f}, K={K:.2f}, rho={float(rho(torch.tensor(float(K)), static)):.2f}',
+                 fontsize=11)
+    ax.legend(loc='upper right', fontsize=10)
     return ax
 
 # %% ../nbs/07_unimodal.ipynb #792d42de

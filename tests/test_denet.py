@@ -9,6 +9,7 @@ from bsdual.cost_volume import concat_volume, gwc_volume, feature_volume
 from bsdual.denet import (DEnet, DisparityAttention, AttentionUNet3d, disparity_probability,
                           disparity_regression, head_outputs, upsample_cost)
 from bsdual.features import FeatureExtractor
+from bsdual.fast import band_gwc_volume, band_feature_volume, matrix_upsample_cost   # appendix 90
 
 
 # ---------------------------------------------------------------- cost volumes vs. a plain loop
@@ -47,34 +48,53 @@ def test_concat_volume_equals_loop(D, W):
 @pytest.mark.parametrize('D,W,G,block', [(1, 7, 2, None), (4, 9, 4, None), (5, 13, 2, 3),
                                          (6, 6, 8, None), (10, 7, 4, None), (3, 11, 1, 20)])
 def test_gwc_volume_equals_loop(D, W, G, block):
+    "Lesson 04's plain gwc_volume and appendix 90's band version (any block size) against the loop."
     g = torch.Generator().manual_seed(D * 100 + W)
     fl, fr = torch.randn(2, 8, 3, W, generator=g), torch.randn(2, 8, 3, W, generator=g)
-    v = gwc_volume(fl, fr, D, G, block=block)
-    assert v.shape == (2, G, D, 3, W)
-    torch.testing.assert_close(v, loop_gwc(fl, fr, D, G), atol=1e-5, rtol=1e-5)
+    for v in (gwc_volume(fl, fr, D, G), band_gwc_volume(fl, fr, D, G, block=block)):
+        assert v.shape == (2, G, D, 3, W)
+        torch.testing.assert_close(v, loop_gwc(fl, fr, D, G), atol=1e-5, rtol=1e-5)
 
 
 def test_gwc_gradients_equal_loop():
     g = torch.Generator().manual_seed(0)
     fl, fr = torch.randn(1, 8, 2, 10, generator=g), torch.randn(1, 8, 2, 10, generator=g)
     w = torch.randn(1, 4, 6, 2, 10, generator=g)
-    a, b = fl.clone().requires_grad_(), fr.clone().requires_grad_()
-    (gwc_volume(a, b, 6, 4) * w).sum().backward()
     a2, b2 = fl.clone().requires_grad_(), fr.clone().requires_grad_()
     (loop_gwc(a2, b2, 6, 4) * w).sum().backward()
-    torch.testing.assert_close(a.grad, a2.grad, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(b.grad, b2.grad, atol=1e-5, rtol=1e-5)
+    for volume in (gwc_volume, band_gwc_volume):                    # lesson 04, appendix 90
+        a, b = fl.clone().requires_grad_(), fr.clone().requires_grad_()
+        (volume(a, b, 6, 4) * w).sum().backward()
+        torch.testing.assert_close(a.grad, a2.grad, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(b.grad, b2.grad, atol=1e-5, rtol=1e-5)
 
 
 def test_feature_volume_channels_paper_sizes():
     fl, fr = torch.randn(1, 320, 2, 8), torch.randn(1, 320, 2, 8)
     gl, gr = torch.randn(1, 12, 2, 8), torch.randn(1, 12, 2, 8)
     assert feature_volume(fl, fr, gl, gr, 5, 40).shape == (1, 64, 5, 2, 8)
+    assert band_feature_volume(fl, fr, gl, gr, 5, 40).shape == (1, 64, 5, 2, 8)
+
+
+@pytest.mark.parametrize('W', [7, 8, 12, 16, 20, 64])              # padded and exact band blocks
+def test_band_feature_volume_equals_plain(W):
+    "Appendix 90's feature volume (channels_last_3d, one copy) equals lesson 04's, and the loops."
+    g = torch.Generator().manual_seed(W)
+    fl, fr, gl, gr = (torch.randn(2, c, 3, W, generator=g) for c in (8, 8, 3, 3))
+    fast, plain = band_feature_volume(fl, fr, gl, gr, 6, 4), feature_volume(fl, fr, gl, gr, 6, 4)
+    assert fast.is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(fast, plain, atol=1e-5, rtol=1e-5)
+    ref = torch.cat([loop_concat(gl, gr, 6), loop_gwc(fl, fr, 6, 4)], 1)
+    torch.testing.assert_close(plain, ref, atol=1e-5, rtol=1e-5)
 
 
 def test_cost_volume_bad_input():
     with pytest.raises(ValueError, match='groups'):
         gwc_volume(torch.randn(1, 6, 2, 8), torch.randn(1, 6, 2, 8), 3, 4)
+    with pytest.raises(ValueError, match='groups'):
+        band_gwc_volume(torch.randn(1, 6, 2, 8), torch.randn(1, 6, 2, 8), 3, 4)
+    with pytest.raises(ValueError, match='same shape'):
+        gwc_volume(torch.randn(1, 8, 2, 8), torch.randn(1, 8, 2, 9), 3, 4)
     with pytest.raises(ValueError, match='same shape'):
         concat_volume(torch.randn(1, 6, 2, 8), torch.randn(1, 6, 2, 9), 3)
 
@@ -99,6 +119,17 @@ def test_head_outputs_upsampling():
     torch.testing.assert_close(out['C'], ref)
     torch.testing.assert_close(upsample_cost(c, 16, 12, 20), ref)
     assert ((out['D'] >= 0) & (out['D'] <= 15)).all()
+
+
+@pytest.mark.parametrize('size', [(16, 12, 20), (13, 7, 9), (48, 32, 64)])
+def test_matrix_upsampling_equals_interpolate(size):
+    "Appendix 90's upsampling as matrix products equals lesson 05's F.interpolate (align_corners=False)."
+    g = torch.Generator().manual_seed(sum(size))
+    c = torch.randn(2, 1, 4, 3, 5, generator=g, dtype=torch.float64)
+    ref = torch.nn.functional.interpolate(c, size, mode='trilinear', align_corners=False)[:, 0]
+    torch.testing.assert_close(upsample_cost(c, *size), ref, rtol=0, atol=0)
+    torch.testing.assert_close(matrix_upsample_cost(c, *size), ref, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(matrix_upsample_cost(c.float(), *size), ref.float())
 
 
 # ---------------------------------------------------------------- features

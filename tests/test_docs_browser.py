@@ -5,8 +5,11 @@ what it saw: no console error on any page, every internal link (and its #fragmen
 same sidebar (the whole course) on every page, no raw TeX left after MathJax, the search finds the
 UG lesson, previous/next walk the whole course in notebook order, lessons have an in-page table of
 contents, a notebook-source link, captioned figures, no code wider than the page (long lines wrap)
-and no equation cut off (wide ones scroll).
-Screenshots for a person: `_docs_shots/lesson.png` (the UG lesson), `_docs_shots/figure.png`.
+and no equation cut off (wide ones scroll); every name a lesson documents shown with its code;
+figures numbered, with captions unique on their page; and at a phone's width (400 px) no page wider
+than the screen.
+Screenshots for a person: `_docs_shots/lesson.png` (the UG lesson), `_docs_shots/figure.png`, and
+lesson 08 whole at 1400 and 400 px (`_docs_shots/lesson08-1400.png`, `lesson08-400.png`).
 
 Chromium is the Debian package (`apt-get install -y chromium chromium-driver`), driven by playwright
 (never `playwright install`); `CHROMIUM=/path` names another. Without it the tests skip with that
@@ -46,7 +49,8 @@ READ_PAGE = '''() => {
     source: all('article a').filter(a => /Notebook source/.test(a.innerText)).length,
     math: all('article mjx-container').length,
     mathErrors: all('mjx-merror, [data-mjx-error]').length,
-    overflow: all('article div.highlight pre').filter(p => p.scrollWidth > p.clientWidth + 1)
+    overflow: all('article div.highlight pre')      // code wraps; printed output scrolls in its box
+              .filter(p => !p.closest('.cell_output') && p.scrollWidth > p.clientWidth + 1)
               .map(p => p.innerText.slice(0, 80)),
     wideMath: all('article mjx-container[display="true"]').filter(m =>
                 m.getBoundingClientRect().right > art.getBoundingClientRect().right + 1
@@ -60,6 +64,17 @@ READ_PAGE = '''() => {
     warnings: all('article div.admonition.warning, article div.warning').length,
     brand: (document.querySelector('.navbar-brand') || {}).innerText || '',
     tableLinks: all('article table a[href]').map(a => a.href),
+    apiEntries: all('article section > h3').filter(h => {   // show_doc: <h3>, then the signature
+        const n = h.nextElementSibling;
+        return n && /highlight/.test(n.className) && !n.closest('.cell'); })
+      .map(h => {
+        const name = h.firstChild.textContent.trim(), last = name.split('.').pop();
+        const inputs = all('article .cell_input pre');   // its cell: the code just before, or in it
+        const before = inputs.filter(p => p.compareDocumentPosition(h) & 4).slice(-1);
+        const code = [...before, ...h.parentElement.querySelectorAll('.cell_input pre')]
+                     .map(p => p.innerText).join(' ; ');
+        const esc = last.replace(/[^A-Za-z0-9_]/g, '');
+        return {name, shown: new RegExp('(def|class) +' + esc + '(?![A-Za-z0-9_])').test(code)}; }),
   };
 }'''
 MATHJAX = '() => window.MathJax && MathJax.startup ? MathJax.startup.promise.then(() => 1) : 0'
@@ -143,6 +158,30 @@ def crawl(browser):
 
 
 def _rel(p): return p.relative_to(SITE.resolve())
+
+
+# At a phone's width: the page's width and the first few elements that stick out of the window
+# (code, maths and tables scroll inside their own box and are not counted).
+NARROW = '''() => ({width: document.documentElement.scrollWidth, view: window.innerWidth,
+  wide: [...document.querySelectorAll('article *')].filter(e => {
+      const r = e.getBoundingClientRect();
+      return r.width > 0 && r.right > window.innerWidth + 1
+        && !e.closest('.highlight, mjx-container, .table-wrapper, .cell_output, pre, table');
+    }).slice(0, 3).map(e => e.tagName + ': ' + (e.innerText || '').slice(0, 50))})'''
+
+
+@pytest.fixture(scope='module')
+def narrow(crawl, browser):
+    "Every crawled page at a phone's width (400 px): -> {Path: page and element widths}."
+    page = browser.new_page()
+    page.set_viewport_size({'width': 400, 'height': 800})
+    seen = {}
+    for p in crawl:
+        page.goto(p.as_uri())
+        page.evaluate(MATHJAX)
+        seen[p] = page.evaluate(NARROW)
+    page.close()
+    return seen
 
 
 def test_every_page_loads_without_console_errors(crawl):
@@ -274,3 +313,45 @@ def test_screenshots_of_a_lesson_and_a_figure(crawl, browser):
     a = np.asarray(Image.open(io.BytesIO(png)).convert('L'), dtype=np.float64)
     assert a.shape[0] > 100 and a.shape[1] > 300, f'figure screenshot of {a.shape}'
     assert a.std() > 1.0, f'the figure renders blank (pixel std {a.std():.2f})'
+
+
+def test_every_exported_name_is_shown_with_its_code(crawl):
+    "On each lesson page, the code of each documented function or class is on the page beside it."
+    lessons = [p for p, i in crawl.items() if LESSON.match(i['h1'])]
+    entries = [(p, e) for p in lessons for e in crawl[p]['apiEntries']]
+    assert len(entries) >= 100, f'only {len(entries)} documented names on the lessons'
+    hidden = [f'{p.name}: {e["name"]}' for p, e in entries if not e['shown']]
+    assert not hidden, f'{len(hidden)} names documented without their code:\n' + '\n'.join(hidden)
+
+
+def test_figure_captions_are_unique_on_each_page(crawl):
+    "Figures are numbered, and no two on a page carry the same words after their number."
+    problems = [f'{_rel(p)}: figure without its number: {f["caption"][:60]!r}'
+                for p, i in crawl.items() for f in i['figures']
+                if not re.match(r'Figure \d+', f['caption'].strip())]
+    for p, i in crawl.items():
+        caps = [re.sub(r'^Figure \d+\W*', '', f['caption'].strip()) for f in i['figures']]
+        problems += [f'{_rel(p)}: {caps.count(c)} figures captioned {c[:70]!r}'
+                     for c in sorted(set(caps)) if caps.count(c) > 1]
+    assert not problems, '\n'.join(problems)
+
+
+def test_no_page_is_wider_than_a_phone(narrow):
+    "At 400 px nothing but code, maths and tables (each scrolls in its own box) sticks out."
+    problems = [f'{_rel(p)}: page {n["width"]} px wide at {n["view"]} px; e.g. {n["wide"]}'
+                for p, n in narrow.items() if n['width'] > n['view'] + 1 or n['wide']]
+    assert not problems, f'{len(problems)} pages overflow at 400 px:\n' + '\n'.join(problems)
+
+
+def test_screenshots_at_both_widths(crawl, browser):
+    "A paper lesson (08) at 1400 and 400 px, the whole page, for a person to look at."
+    SHOTS.mkdir(exist_ok=True)
+    lesson = next(p for p in crawl if crawl[p]['h1'].startswith('08 · '))
+    for w in (1400, 400):
+        page = browser.new_page()
+        page.set_viewport_size({'width': w, 'height': 900})
+        page.goto(lesson.as_uri())
+        page.evaluate(MATHJAX)
+        page.screenshot(path=str(SHOTS / f'lesson08-{w}.png'), full_page=True)
+        page.close()
+        assert (SHOTS / f'lesson08-{w}.png').stat().st_size > 10_000

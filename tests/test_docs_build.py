@@ -160,9 +160,10 @@ def test_builder_renders_a_project(project):
     assert '\\(x^2\\)' in lesson and '\\[D = \\sum_{d} d \\, P_d\\]' in lesson
     assert 'src="_static/mathjax/tex-svg.js"' in lesson
     assert (site / '_static' / 'mathjax' / 'tex-svg.js').is_file()
-    # figures: PNG files, captions from the markdown before them or from `#| fig-cap`
+    # figures: PNG files, numbered, captioned by `#| fig-cap` or else by their section's heading
+    # (never by the sentence above, which the page already shows)
     caps = re.findall(r'<figcaption>\s*<p><span class="caption-text">(.*?)</span>', lesson, re.S)
-    assert caps == ['The curve. A bent line drawn by matplotlib.', 'A caption given in the cell']
+    assert caps == ['Figure 1. The curve', 'Figure 2. A caption given in the cell']
     imgs = re.findall(r'<img alt="([^"]*)"[^>]*src="(_images/[^"]+\.png)"', lesson)
     assert len(imgs) == 2 and not any(alt.startswith('<Figure') for alt, _ in imgs)
     assert all((site / src).read_bytes()[:8] == b'\x89PNG\r\n\x1a\n' for _, src in imgs)

@@ -81,7 +81,9 @@ def test_plain_and_fast_tiny_demo_training_step_agree(pair):
         assert g1[n] is not None and g2[n] is not None, n
         rel = ((g1[n] - g2[n]).norm() / g2[n].norm().clamp_min(1e-30)).item()
         assert rel < 1e-4, (n, rel)                                # float32 round-off: seen < 1e-5
-    for n in b1: assert torch.allclose(b1[n].double(), b2[n].double(), rtol=1e-6, atol=1e-7), n
+    # BN statistics: float32 round-off; the plain upsampling (F.interpolate, lesson 05) rounds
+    # otherwise than the fast one (matrix products): seen 1.9e-6 relative in a Confnet's running mean
+    for n in b1: assert torch.allclose(b1[n].double(), b2[n].double(), rtol=1e-5, atol=1e-7), n
 
 
 def test_a_resume_may_switch_paths():
@@ -94,3 +96,33 @@ def test_a_resume_may_switch_paths():
     _check_resume({'config': old, 'run': ck['run']}, cfg, {'data': 'synthetic'}, 'last.pt')
     with pytest.raises(TrainSetupError, match='lr'):
         _check_resume(ck, cfg.replace(lr=1.0), {'data': 'synthetic'}, 'last.pt')
+
+
+def test_plain_lessons_never_import_the_fast_path():
+    "The imports go one way: bsdual.fast imports the lessons' modules, never the reverse."
+    import subprocess, sys
+    code = ('import sys, bsdual.features, bsdual.cost_volume, bsdual.denet, bsdual.confnet; '
+            "print('bsdual.fast' in sys.modules)")
+    r = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True)
+    assert r.stdout.strip() == 'False', r.stdout + r.stderr
+
+
+@pytest.mark.parametrize('train', [True, False])
+def test_moved_pieces_agree_with_the_lessons(train):
+    "FastDEnet's C_feat (appendix 90's band volume) and heads (matrix upsampling) vs lesson 04/05's."
+    from bsdual.denet import DEnet
+    cfg = load_preset('micro')
+    torch.manual_seed(0)
+    plain = DEnet(cfg).double().train(train)
+    fast = use_fast(DEnet(cfg).double().train(train))
+    fast.load_state_dict(plain.state_dict())
+    g = torch.Generator().manual_seed(1)
+    l, r = (torch.rand(2, 3, cfg.crop_h, cfg.crop_w, generator=g, dtype=torch.float64) for _ in range(2))
+    with torch.no_grad():
+        vf, vp = fast.volume(l, r), plain.volume(l, r)
+        assert vf.is_contiguous(memory_format=torch.channels_last_3d)
+        torch.testing.assert_close(vf, vp, rtol=1e-12, atol=1e-13)
+        c = torch.randn(2, 1, cfg.max_disp // 4, cfg.crop_h // 4, cfg.crop_w // 4, generator=g,
+                        dtype=torch.float64)
+        hf, hp = fast.outputs(c, cfg.crop_h, cfg.crop_w), plain.outputs(c, cfg.crop_h, cfg.crop_w)
+    for k in ('C', 'P', 'D'): torch.testing.assert_close(hf[k], hp[k], rtol=1e-12, atol=1e-13)

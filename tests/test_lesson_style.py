@@ -22,7 +22,10 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 CHECKED = ['03_features', '04_cost_volume', '05_denet', '06_confnet', '07_unimodal', '08_losses',
-           '09_dual', '11_metrics', '12_baselines', '13_reconstruction', '01_data', '02_datasets']
+           '09_dual', '11_metrics', '12_baselines', '13_reconstruction', '01_data', '02_datasets',
+           '10_training', '14_predict', '15_experiments', '17_authors', '19_general',
+           '91_precision', '95_claim', '90_fast', '92_engineering', '94_formats',
+           '00_config', '16_cli', '93_renderer', '98_decisions', '18_owndata']
 MAX_LINES, MAX_COLS = 40, 100
 _DIRECTIVE = re.compile(r'^\s*#\|\s*([\w-]+)')
 _HIDDEN_EXPORT = ('export', 'exporti')
@@ -103,3 +106,45 @@ def test_site_shows_exported_code_expanded():
     assert staged[0]['source'] == 'def f(x):\n    return x'
     assert 'hide-input' not in staged[0]['metadata']['tags']
     assert 'hide-input' in staged[1]['metadata']['tags']
+
+
+# Figures legible on the site. The page's column is about 750 px wide (Chromium at 1400 px), so a
+# figure w inches wide (100 dpi, bsdual/course.mplstyle) is shown at min(1, 7.5 / w) of its size and a
+# font of f pt appears at f * min(1.04, 7.8 / w) pt. Every figure size and font size written in a
+# cell must come out at >= 9 pt; text at matplotlib's sizes counts at the style's smallest (11 pt,
+# tick labels) where the notebook uses the course style, else at matplotlib's default (10 pt).
+# Sizes computed at run time cannot be read here and are not checked.
+MIN_PT, COLUMN_IN, DPI_SCALE = 9.0, 7.8, 1.04
+_FIGSIZE = re.compile(r'figsize\s*=\s*\(\s*([0-9.]+)\s*,')
+_FONTSIZE = re.compile(r'(?<![A-Za-z_])(?:fontsize|labelsize|size)\s*=\s*([0-9.]+)')
+FIGURE_NOTEBOOKS = sorted(p.stem for p in (ROOT / 'nbs').glob('*.ipynb'))
+
+
+def rendered_pt(size_pt: float, width_in: float) -> float:
+    "The size on the site of `size_pt` text in a figure `width_in` inches wide."
+    return size_pt * min(DPI_SCALE, COLUMN_IN / width_in)
+
+
+def test_rendered_pt_by_hand():
+    assert rendered_pt(10, 5) == 10 * 1.04           # narrower than the column: shown at 100 dpi
+    assert rendered_pt(11, 15.6) == 11 * 0.5         # twice the column: half size
+
+
+@pytest.mark.parametrize('name', FIGURE_NOTEBOOKS)
+def test_figures_are_legible(name):
+    cells = _cells(name)
+    styled = any('bsdual.course' in line for _, _, lines, _ in cells for line in lines)
+    base = 11.0 if styled else 10.0
+    problems = []
+    for i, kind, lines, _ in cells:
+        if kind != 'code': continue
+        src = '\n'.join(lines)
+        widths = [float(w) for w in _FIGSIZE.findall(src)]
+        w = max(widths, default=6.4)                     # matplotlib's default figure width
+        if widths and rendered_pt(base, w) < MIN_PT:
+            problems.append(f'  cell {i}: a figure {w:g} in wide shows {base:g} pt text at '
+                            f'{rendered_pt(base, w):.1f} pt')
+        problems += [f'  cell {i}: size={f} in a figure {w:g} in wide: '
+                     f'{rendered_pt(float(f), w):.1f} pt' for f in _FONTSIZE.findall(src)
+                     if rendered_pt(float(f), w) < MIN_PT]
+    assert not problems, _report(name, problems + [f'  (under {MIN_PT:g} pt on the site)'])
