@@ -9,7 +9,7 @@ BIN := $(VENV)/bin
 TORCH ?= torch==2.13.0
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
-.PHONY: demo test test-logs cpu-info lab docs docs-quarto venv dev drift nbtest pytest docs-check clean
+.PHONY: demo test test-logs cpu-info lab docs docs-quarto venv dev drift layers nbtest pytest docs-check clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -34,7 +34,7 @@ demo: venv
 ## Every test: export drift, every notebook, pytest, the docs build and its browser check. The last
 ## line says which checks were skipped and why (never "all checks passed" after a skipped one).
 LOGS := .test-logs
-test: dev test-logs cpu-info drift nbtest pytest docs-check
+test: dev test-logs cpu-info drift layers nbtest pytest docs-check
 	@skips=$$(grep -h '^SKIPPED' $(LOGS)/*.log 2>/dev/null || true); \
 	if [ -n "$$skips" ]; then echo "$$skips"; \
 	  echo "make test: the checks that ran passed, but some were SKIPPED (above, with why):"; \
@@ -55,6 +55,11 @@ cpu-info: dev
 
 drift: dev
 	@bash tools/check_drift.sh
+
+## The module graph: no circle, every import downward (tools/check_layers.py, CONTRIBUTING.md).
+layers: dev
+	@mkdir -p $(LOGS)
+	set -o pipefail; $(BIN)/python tools/check_layers.py | tee $(LOGS)/layers.log
 
 nbtest: dev
 	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/nbdev-test --n-workers 2 --timing

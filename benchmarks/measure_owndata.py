@@ -1,4 +1,4 @@
-"""Measurements behind bsdual.owndata's rules (prints the figures the lesson quotes).
+"""Measurements behind the rules of bsdual.scale and bsdual.rectify (prints the figures lessons 22 and 20 quote).
 
 1. Saturation (`--checkpoint CKPT`, a trained model): how far up its range the model predicts on
    synthetic pairs whose true disparities span 0.67 S .. 2 S, and how often the rule
@@ -18,7 +18,8 @@ import numpy as np
 import torch
 
 from bsdual.data import FlyingShapes, SyntheticStereo
-from bsdual.owndata import SATURATION_P99, _u8, derectify, predict_at_scale, rectification_check
+from bsdual.rectify import derectify, rectification_check, to_u8
+from bsdual.scale import SATURATION_P99, predict_at_scale, predict_scaled
 
 
 def saturation(ckpt: str, n: int, height: int, width: int):
@@ -72,7 +73,7 @@ def saturation(ckpt: str, n: int, height: int, width: int):
 def scales(ckpt: str, n: int):
     "EPE of fixed scales and of 'auto' on 640x384 pairs whose disparities reach about 3 S."
     import warnings
-    from bsdual.owndata import predict_scaled
+
     from bsdual.predict import Predictor
 
     P = Predictor.from_checkpoint(ckpt, device='cpu')
@@ -113,7 +114,7 @@ def rect(n: int):
             ds = gen(n, H, W, 48, seed=5)
             for i in range(n):
                 s = ds[i]
-                L, R = _u8(s['left']), _u8(s['right'])
+                L, R = to_u8(s['left']), to_u8(s['right'])
                 for c, rv in cases.items():
                     res.setdefault(c, []).append(
                         rectification_check(L, derectify(R, K, rv) if any(rv) else R)

@@ -9,16 +9,14 @@ from pathlib import Path
 import torch
 from torch import nn
 import torch.nn.functional as F
-from .config import Config, ConfigError, load_preset
+from .config import ARCH_KEYS, Config, ConfigError, load_preset, register_arch
 from .features import ConvBN, Compress, init_weights
 from .cost_volume import concat_volume
 from .denet import conv_bn3d, deconv_bn3d, CostHead
 from .fast import bn_act, recompute_activations, detached_cost, band_gwc_volume
 from .fast import fused_head_outputs as head_outputs
 from .data import unpad
-from .predict import CheckpointError, ARCH_KEYS
-from .train import TrainSetupError, atomic_save
-from .engine import read_torch_file
+from .engine import CheckpointError, TrainSetupError, atomic_save, read_torch_file
 
 # %% auto #0
 __all__ = ['BRANCHES', 'REPO', 'CONVENTIONS', 'conv_bn2d', 'PlainBlock', 'ReleaseFeatures', 'Hourglass3d', 'ReleaseConfnet',
@@ -516,3 +514,6 @@ def convert_main(argv=None) -> int:
     try: return _convert(argv)
     except (ValueError, OSError) as e:
         print(f'bsdual convert: error: {e}', file=sys.stderr); return 2
+
+# %% ../nbs/17_authors.ipynb #ef4ac3f8
+register_arch('release', sys.modules[__name__])

@@ -5,12 +5,19 @@
 # %% ../nbs/95_claim.ipynb #352fb10d
 from __future__ import annotations
 import argparse, itertools, json, math, os, subprocess, sys, time
+from importlib.resources import files
 from pathlib import Path
 import numpy as np
 import torch
 from .config import Config, load_preset
-from .experiments import train_base, _train, benchmark, parse_seeds, pseudo_label_quality
+from .data import collate
+from .dual import predict_pair
+from .engine import make_data
+from .experiments import (benchmark, parse_seeds, pseudo_label_quality, train_base,
+                                train_stages)
 from .metrics import disparity_metrics
+from .predict import Predictor, load_checkpoint
+from .train import build_model, supervised_loss, unsupervised_loss
 
 # %% auto #0
 __all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'LATER_KEYS', 'N_BINS', 'ENDPOINTS', 'PRIMARY', 'REFERENCE', 'FAMILIES',
@@ -66,8 +73,6 @@ def _mae_out3(d, s) -> tuple:
 @torch.no_grad()
 def score_model(path, ds) -> dict:
     "Per test pair: MAE / >3 px of A, B, (D_a + D_b)/2, the pick and the oracle; K's reliability."
-    from bsdual.predict import Predictor
-    from bsdual.dual import predict_pair
     p = Predictor.from_checkpoint(path, precision=PRECISION)
     rows, rel = [], {b: None for b in 'ab'}
     for i in range(len(ds)):
@@ -100,10 +105,6 @@ def teacher_quality(path, cfg: Config) -> dict:
 # %% ../nbs/95_claim.ipynb #7587f1b8
 def gradient_norms(path, cfg: Config, n_batches: int = 4) -> dict:
     "Mean norm of the DEnets' gradient of L_full (labelled) and of L_self (unlabelled) at `path`."
-    from bsdual.predict import load_checkpoint
-    from bsdual.train import build_model, supervised_loss, unsupervised_loss
-    from bsdual.engine import make_data
-    from bsdual.data import collate
     ck, _ = load_checkpoint(path)
     model = build_model('dual', cfg); model.load_state_dict(ck['model']); model.train()
     rd = make_data(cfg, stages=('semi',))
@@ -185,7 +186,8 @@ def run_seed(out, regime: str, seed: int, arms=tuple(ARMS), semi_epochs=None, pr
                            f"machine?): they cannot be compared with new ones; move {root} away")
     for arm in arms:
         acfg = cfg.replace(**ARMS[arm])
-        path = _train(acfg, root / 'runs' / arm, ('semi',), init=base['warmup'], progress=progress)
+        path = train_stages(acfg, root / 'runs' / arm, ('semi',), init=base['warmup'],
+                            progress=progress)
         res['arms'][arm] = {'config': acfg.to_dict(), **score_model(path, data['test']),
                             'teachers': teacher_quality(path, acfg), 'commit': commit,
                             'command': command}
@@ -826,8 +828,7 @@ def write_results(runs, out) -> list:
 # %% ../nbs/95_claim.ipynb #393aab7c
 def load_results(folder=None) -> dict:
     "{regime: result dict} of the committed result files (experiments/claim by default)."
-    import bsdual
-    root = Path(bsdual.__file__).resolve().parents[1]
+    root = Path(str(files('bsdual'))).resolve().parent
     folder = root / 'experiments' / 'claim' if folder is None else folder
     names = (*REGIMES, 'round2')
     return {r: json.loads((Path(folder) / f'{r}.json').read_text()) for r in names

@@ -5,6 +5,7 @@
 # %% ../nbs/16_cli.ipynb #88e29e32
 from __future__ import annotations
 import importlib, sys
+from . import __version__
 from .config import list_presets, load_preset, settings_path
 
 # %% auto #0
@@ -23,10 +24,10 @@ COMMANDS = {
     'presets':  ('bsdual.cli', 'presets_main', 'list the presets of settings.ini, or show one'),
     'convert':  ('bsdual.authors', 'convert_main',
                  "the authors' released .ckpt -> a bsdual checkpoint"),
-    'models':   ('bsdual.owndata', 'models_main', 'registered models, their cards; register one'),
-    'frames':   ('bsdual.owndata', 'frames_main', 'a stereo video as a folder of pairs'),
-    'rectify':  ('bsdual.owndata', 'rectify_main', 'rectify pairs with a stereo calibration'),
-    'adapt':    ('bsdual.owndata', 'adapt_main', 'label-free adaptation to your pairs/video'),
+    'models':   ('bsdual.general', 'models_main', 'registered models, their cards; register one'),
+    'frames':   ('bsdual.pairs', 'frames_main', 'a stereo video as a folder of pairs'),
+    'rectify':  ('bsdual.rectify', 'rectify_main', 'rectify pairs with a stereo calibration'),
+    'adapt':    ('bsdual.adapt', 'adapt_main', 'label-free adaptation to your pairs/video'),
     'general':  ('bsdual.general', 'general_main',
                  'the bundled model: build it, compare it, adaptation study'),
 }
@@ -57,7 +58,7 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ('-h', '--help'): print(_usage()); return 0
     if argv[0] in ('-V', '--version'):
-        import bsdual; print(f'bsdual {bsdual.__version__}'); return 0
+        print(f'bsdual {__version__}'); return 0
     if argv[0] not in COMMANDS:
         print(f"bsdual: unknown command {argv[0]!r}\n\n{_usage()}", file=sys.stderr); return 2
     mod, fn, _ = COMMANDS[argv[0]]

@@ -4,13 +4,15 @@
 
 # %% ../nbs/00_config.ipynb #bb5f5f38
 from __future__ import annotations
-import argparse, configparser, dataclasses, os, typing
+import argparse, configparser, dataclasses, os, sys, typing
 from dataclasses import dataclass, field, fields, replace
+from importlib.resources import files
 from pathlib import Path
 
 # %% auto #0
-__all__ = ['PRECISIONS', 'ARCHS', 'Config', 'arch_module', 'convert_foreign', 'ConfigError', 'parse_value', 'validate',
-           'settings_path', 'list_presets', 'load_preset', 'add_config_args', 'overrides_from_args', 'config_from_args']
+__all__ = ['PRECISIONS', 'ARCHS', 'ARCH_KEYS', 'Config', 'register_arch', 'arch_module', 'convert_foreign', 'ConfigError',
+           'parse_value', 'validate', 'settings_path', 'list_presets', 'load_preset', 'add_config_args',
+           'overrides_from_args', 'config_from_args', 'run_cli']
 
 # %% ../nbs/00_config.ipynb #008db3c9
 PRECISIONS = ('auto', 'fp32', 'bf16', 'fp16')   # the `precision` key (bsdual.precision resolves it)
@@ -183,20 +185,28 @@ class Config(_Data):
         return validate(replace(self, **{k: parse_value(k, v) for k, v in kw.items()}))
 
 # %% ../nbs/00_config.ipynb #4952fed3
-import importlib
+ARCHS = {'bsdual': None, 'release': None}  # arch -> the module that builds it (None: built in)
+ARCH_KEYS = ('max_disp', 'stage_channels', 'stage_blocks', 'concat_channels', 'groups',
+             'channels_3d', 'n_unets', 'attention', 'attention_reduction', 'confnet_channels',
+             'confnet_input', 'cost_head', 'arch', 'input_mean', 'input_std')  # fix the network
 
-ARCHS = {'bsdual': None, 'release': 'bsdual.authors'}  # arch -> module building it (None: built in)
+def register_arch(arch: str, module) -> None:
+    "Record `module` as the one that builds `arch` (called by that module when it is imported)."
+    if arch not in ARCHS: raise ConfigError(f"register_arch: unknown arch {arch!r}")
+    ARCHS[arch] = module
 
 def arch_module(arch: str):
-    "The module implementing `arch` (imported on first use), or None for the built-in 'bsdual'."
+    "The module registered for `arch`, or None for the built-in 'bsdual'."
     if arch not in ARCHS: raise ConfigError(f"unknown arch {arch!r} (known: {', '.join(ARCHS)})")
-    return importlib.import_module(ARCHS[arch]) if ARCHS[arch] else None
+    if arch != 'bsdual' and ARCHS[arch] is None:
+        raise ConfigError(f"arch {arch!r}: no module registered for it (import bsdual.authors)")
+    return ARCHS[arch]
 
 # %% ../nbs/00_config.ipynb #a17c0002
 def convert_foreign(ck, path):
     "A bsdual checkpoint dict converted from a foreign checkpoint `ck` read from `path`, or None."
     for mod in filter(None, ARCHS.values()):
-        out = importlib.import_module(mod).from_foreign(ck, path)
+        out = mod.from_foreign(ck, path)
         if out is not None: return out
     return None
 
@@ -339,8 +349,7 @@ def validate(c: Config, source: str = 'override') -> Config:
 def settings_path() -> Path:
     "The presets file: `$BSDUAL_SETTINGS` if set, else the `settings.ini` shipped with bsdual."
     if os.environ.get('BSDUAL_SETTINGS'): return Path(os.environ['BSDUAL_SETTINGS'])
-    import bsdual
-    return Path(bsdual.__file__).with_name('settings.ini')
+    return Path(str(files('bsdual'))) / 'settings.ini'
 
 # %% ../nbs/00_config.ipynb #b181ff74
 def _read_ini(path: Path) -> configparser.ConfigParser:
@@ -403,3 +412,12 @@ def overrides_from_args(args: argparse.Namespace) -> dict:
 def config_from_args(args: argparse.Namespace) -> Config:
     "Load `--preset` from `--settings` with the command-line overrides."
     return load_preset(args.preset, args.settings, **overrides_from_args(args))
+
+# %% ../nbs/00_config.ipynb #f3b23073
+def run_cli(fn, argv, prog) -> int:
+    "Run a CLI body: user errors become one line on stderr and exit status 2."
+    try:
+        return fn(list(sys.argv[1:] if argv is None else argv))
+    except (ValueError, OSError, ConfigError) as e:
+        print(f'{prog}: error: {e}', file=sys.stderr)
+        return 2

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 # %% auto #0
-__all__ = ['shifted_right', 'shift_mask', 'concat_parts', 'concat_volume', 'gwc_volume', 'feature_volume']
+__all__ = ['shifted_right', 'shift_mask', 'check_pair', 'concat_parts', 'concat_volume', 'gwc_volume', 'feature_volume']
 
 # %% ../nbs/04_cost_volume.ipynb #957de6c7
 def shifted_right(fr: torch.Tensor, D: int) -> torch.Tensor:
@@ -24,7 +24,7 @@ def shift_mask(D: int, W: int, device=None) -> torch.Tensor:
     return torch.arange(W, device=device)[None] >= s
 
 # %% ../nbs/04_cost_volume.ipynb #25617cae
-def _check(fl, fr, D):
+def check_pair(fl, fr, D):
     if fl.dim() != 4 or fl.shape != fr.shape:
         raise ValueError(f"fl and fr must be [B, C, H, W] of the same shape, got "
                          f"{tuple(fl.shape)} and {tuple(fr.shape)}")
@@ -33,7 +33,7 @@ def _check(fl, fr, D):
 
 def concat_parts(fl: torch.Tensor, fr: torch.Tensor, D: int):
     "The two halves of C_concat: F_l(x) and F_r(x - s), each [B, C, D, H, W], zero where x < s."
-    _check(fl, fr, D)
+    check_pair(fl, fr, D)
     W = fl.shape[-1]
     m = shift_mask(D, W, fl.device).to(fl.dtype)[:, None]    # [D, 1, W]
     return fl[:, :, None] * m, shifted_right(fr, D)
@@ -46,7 +46,7 @@ def concat_volume(fl: torch.Tensor, fr: torch.Tensor, D: int) -> torch.Tensor:
 # %% ../nbs/04_cost_volume.ipynb #62fe18bd
 def gwc_volume(fl: torch.Tensor, fr: torch.Tensor, D: int, groups: int) -> torch.Tensor:
     "C_group of Eq. 2: mean over each group's channels of F_l(x) * F_r(x-s), [B, G, D, H, W]."
-    _check(fl, fr, D)
+    check_pair(fl, fr, D)
     B, C, H, W = fl.shape
     if C % groups: raise ValueError(f"channels ({C}) must be divisible by groups ({groups})")
     out = fl.new_zeros(B, groups, D, H, W)                   # [B, G, D, H, W], zero where x < s

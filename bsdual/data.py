@@ -4,19 +4,21 @@
 
 # %% ../nbs/01_data.ipynb #b1165025
 from __future__ import annotations
-import math, numbers
+import functools, math, numbers
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
-from .renderer import _SS, _compose_layers, _plane, _shape, _colourful, endoscopic_layers
-# importable here as before
-from .renderer import _field, _grain, _invert, _lerp, _limit_slope, _layer, _blobs
+from .renderer import (SS, blob_field, colourful_texture, compose_layers, endoscopic_layers,
+                             grain_field, invert_map, lerp_field, limit_slope, noise_field,
+                             random_plane, random_shape, render_layer)
 
 # %% auto #0
-__all__ = ['DataError', 'stereo_Q', 'warp_right_to_left', 'SyntheticStereo', 'FlyingShapes', 'reflective_mask', 'sanitize_disp',
-           'check_sample', 'hflip_stereo', 'Augment', 'item_seed', 'AugmentedDataset', 'pad_to_multiple', 'unpad',
-           'collate']
+__all__ = ['TRAIN_TEXTURES', 'HELD_OUT_TEXTURES', 'DataError', 'stereo_Q', 'warp_right_to_left', 'SyntheticStereo',
+           'FlyingShapes', 'reflective_mask', 'sanitize_disp', 'check_sample', 'hflip_stereo', 'Augment', 'item_seed',
+           'AugmentedDataset', 'pad_to_multiple', 'unpad', 'collate', 'texture_image', 'natural_texture',
+           'NaturalShapes', 'Interleave', 'general_dataset']
 
 # %% ../nbs/01_data.ipynb #102701b7
 class DataError(ValueError):
@@ -130,7 +132,7 @@ def _sensor(rng, c, noise):
 # %% ../nbs/01_data.ipynb #5063ad78
 def _compose(self: SyntheticStereo, rng, layers, i) -> dict:
     "Render both views from the surface layers; exact disparities and validity for both views."
-    fL, fR, disp, valid, disp_r, valid_r = _compose_layers(layers, self.W)
+    fL, fR, disp, valid, disp_r, valid_r = compose_layers(layers, self.W)
     cL, cR = fL[:3], fR[:3]
     left, right = _sensor(rng, cL, self.noise), _sensor(rng, cR, self.noise)
     return dict(left=_t(left), right=_t(right), **_gt(disp, valid, disp_r, valid_r, self.S),
@@ -172,7 +174,7 @@ class FlyingShapes(Dataset):
     def texture(self, rng, U, Y, W):
         ("The albedo [3, H, N] of one layer on its surface grid U, Y (subclasses bring other "
          "textures).")
-        return _colourful(rng, U, Y, W)
+        return colourful_texture(rng, U, Y, W)
 
 # %% ../nbs/01_data.ipynb #1c65f339
 def _flyingshapes_getitem(self: FlyingShapes, i: int) -> dict:
@@ -183,29 +185,29 @@ def _flyingshapes_getitem(self: FlyingShapes, i: int) -> dict:
     # its own stream: never the scenes of SyntheticStereo
     rng = np.random.default_rng([self.seed, i, 1])
     H, W, S = self.H, self.W, self.S
-    N = (W + int(math.ceil(S)) + 2) * _SS
-    L = (N - 1) / _SS                                            # the grid spans u in [0, L]
-    U, Y = np.meshgrid(np.arange(N, dtype=np.float32) / _SS, np.arange(H, dtype=np.float32))
+    N = (W + int(math.ceil(S)) + 2) * SS
+    L = (N - 1) / SS                                            # the grid spans u in [0, L]
+    U, Y = np.meshgrid(np.arange(N, dtype=np.float32) / SS, np.arange(H, dtype=np.float32))
     r0, r1 = self.disp_range
     lo, hi = r0 * S, r1 * S
     mid = lo + (hi - lo) * rng.uniform(0.15, 0.5)               # background below mid, shapes above
     plane = lambda d0, b, c, uc, yc: (d0 + b * (U - uc) + c * (Y - yc)).astype(np.float32)
-    layers = [dict(D=plane(*_plane(rng, lo, mid, W / 2, H / 2, L, H, rng.random() < 0.7),
+    layers = [dict(D=plane(*random_plane(rng, lo, mid, W / 2, H / 2, L, H, rng.random() < 0.7),
                            W / 2, H / 2), mask=None)]
     for _ in range(int(rng.integers(self.shapes[0], self.shapes[1] + 1))):
-        uc, yc, ext, mask = _shape(rng, W, H)
+        uc, yc, ext, mask = random_shape(rng, W, H)
         # its bounding box on the grid
         y0, y1 = max(0, math.floor(yc - ext)), min(H, math.ceil(yc + ext) + 1)
-        c0, c1 = max(0, math.floor((uc - ext) * _SS)), min(N, math.ceil((uc + ext) * _SS) + 2)
+        c0, c1 = max(0, math.floor((uc - ext) * SS)), min(N, math.ceil((uc + ext) * SS) + 2)
         if y1 - y0 < 1 or c1 - c0 < 2: continue                     # off the grid
-        D = plane(*_plane(rng, mid, hi, uc, yc, L, H, rng.random() < self.slant), uc, yc)
+        D = plane(*random_plane(rng, mid, hi, uc, yc, L, H, rng.random() < self.slant), uc, yc)
         layers.append(dict(D=D, mask=mask, rows=(y0, y1), box=(y0, y1, c0, c1)))
     for l in layers:                                    # textures only where the layer can be seen
         y0, y1, c0, c1 = l.get('box', (0, H, 0, N))
         tex = np.zeros((3, H, N), np.float32)
         tex[:, y0:y1, c0:c1] = self.texture(rng, U[y0:y1, c0:c1], Y[y0:y1, c0:c1], W)
-        l['L'], l['R'] = tex[:, :, :W * _SS:_SS], tex
-    fL, fR, disp, valid, disp_r, valid_r = _compose_layers(layers, W)
+        l['L'], l['R'] = tex[:, :, :W * SS:SS], tex
+    fL, fR, disp, valid, disp_r, valid_r = compose_layers(layers, W)
     s = dict(left=_t(_sensor(rng, fL, self.noise)), right=_t(_sensor(rng, fR, self.noise)))
     if self.labelled: s.update(_gt(disp, valid, disp_r, valid_r, S))
     return dict(s, f=self.f, baseline=self.baseline, doffs=0.0,
@@ -409,3 +411,89 @@ def collate(samples: list) -> dict:
             out[k] = torch.tensor([float(v) for v in vals], dtype=torch.float32)
         else: out[k] = list(vals)
     return out
+
+# %% ../nbs/01_data.ipynb #15e23e7f
+TRAIN_TEXTURES = ('astronaut', 'camera', 'cell', 'chelsea', 'coins', 'grass', 'gravel',
+                  'hubble_deep_field', 'page', 'retina', 'rocket', 'text', 'clock', 'grace_hopper')
+HELD_OUT_TEXTURES = ('coffee', 'brick', 'moon', 'immunohistochemistry')
+
+@functools.lru_cache(maxsize=None)
+def texture_image(name: str) -> np.ndarray:
+    "A bundled photograph as float32 RGB [h, w, 3] in [0, 1] (scikit-image data, or matplotlib's)."
+    if name == 'grace_hopper':
+        import matplotlib.cbook
+        with matplotlib.cbook.get_sample_data('grace_hopper.jpg') as f:
+            img = cv2.imdecode(np.frombuffer(f.read(), np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+    else:
+        import skimage.data
+        fn = getattr(skimage.data, name, None)
+        if fn is None: raise DataError(f'texture_image: scikit-image has no image {name!r}')
+        img = np.asarray(fn())
+    img = img.astype(np.float32) / (255.0 if img.dtype == np.uint8 else 1.0)
+    if img.ndim == 2: img = np.repeat(img[..., None], 3, 2)
+    return np.ascontiguousarray(img[..., :3])
+
+# %% ../nbs/01_data.ipynb #3a42f2b9
+def natural_texture(rng, U, Y, names=TRAIN_TEXTURES) -> np.ndarray:
+    "A photograph laid on the surface grid U, Y [H, N] (scaled, rotated, tinted): [3, H, N]."
+    img = texture_image(names[int(rng.integers(len(names)))])
+    h, w = img.shape[:2]
+    s, a = math.exp(rng.uniform(math.log(0.4), math.log(2.0))), rng.uniform(0, 2 * math.pi)
+    x0, y0 = rng.uniform(0, w), rng.uniform(0, h)
+    c, si = math.cos(a), math.sin(a)
+    mx = (x0 + s * (c * U - si * Y)).astype(np.float32)          # image column of a surface point
+    my = (y0 + s * (si * U + c * Y)).astype(np.float32)          # image row
+    tex = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)   # [H, N, 3]
+    tint = rng.uniform(0.5, 1.2, 3).astype(np.float32)
+    k = rng.uniform(0.6, 1.6)                                    # contrast around the mean
+    m = tex.mean((0, 1), keepdims=True)
+    tex = (m + k * (tex - m)) * tint
+    return np.clip(tex, 0, 1).transpose(2, 0, 1).astype(np.float32)
+
+# %% ../nbs/01_data.ipynb #bf7f7b4b
+class NaturalShapes(FlyingShapes):
+    "FlyingShapes whose layers wear photographs (probability `natural`) or procedural textures."
+    def __init__(self, *args, textures=TRAIN_TEXTURES, natural: float = 0.75, **kw):
+        super().__init__(*args, **kw)
+        if not 0 <= natural <= 1:
+            raise DataError(f'NaturalShapes: natural={natural!r} must be in [0, 1]')
+        self.textures, self.natural = tuple(textures), float(natural)
+        for t in self.textures: texture_image(t)                 # a missing image fails here, once
+
+    def texture(self, rng, U, Y, W):
+        "A photograph (probability `natural`) or FlyingShapes' procedural texture."
+        if rng.random() < self.natural: return natural_texture(rng, U, Y, self.textures)
+        return super().texture(rng, U, Y, W)
+
+    def __getitem__(self, i: int) -> dict:
+        "Sample i, named as a natural-texture pair."
+        s = super().__getitem__(i)
+        s['name'] = s['name'].replace('flyingshapes', 'naturalshapes')
+        return s
+
+# %% ../nbs/01_data.ipynb #fe507982
+class Interleave(Dataset):
+    "Several datasets as one, item i taken from part i mod k (so every prefix is balanced)."
+    def __init__(self, parts):
+        self.parts = list(parts)
+        if not self.parts: raise DataError('Interleave: no datasets given')
+        self.n = sum(len(p) for p in self.parts)
+        self.index = [(j, k) for k in range(max(len(p) for p in self.parts))
+                      for j, p in enumerate(self.parts) if k < len(p)]
+
+    def __len__(self): return self.n
+
+    def __getitem__(self, i: int) -> dict:
+        "Item i of the interleaved sequence."
+        j, k = self.index[i]
+        return self.parts[j][k]
+
+# %% ../nbs/01_data.ipynb #cf636ccd
+def general_dataset(n: int, height: int, width: int, max_disp: float, seed: int = 0,
+                    labelled: bool = True, textures=TRAIN_TEXTURES) -> Interleave:
+    "The generalisation mix: n pairs, half NaturalShapes, half synthetic endoscopic scenes."
+    na = (n + 1) // 2
+    kw = dict(labelled=labelled)
+    parts = [NaturalShapes(na, height, width, max_disp, seed=seed, textures=textures, **kw)]
+    if n - na: parts.append(SyntheticStereo(n - na, height, width, max_disp, seed=seed + 7, **kw))
+    return Interleave(parts)

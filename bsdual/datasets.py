@@ -5,28 +5,25 @@
 # %% ../nbs/02_datasets.ipynb #95a138d0
 from __future__ import annotations
 from torch.utils.data import Dataset
+from .config import load_preset
+from .data import FlyingShapes, SyntheticStereo, general_dataset
 # the readers, writers and loaders of appendix 94, importable from here
 from .formats import *
-from .formats import _decode, _dir, _file, _first, _video_frames  # (bsdual.owndata uses them)
+from .formats import DatasetError
+from .pairs import FolderStereo, VideoStereo, example_folder
 
 # %% auto #0
 __all__ = ['DATASETS', 'DATASET_NAMES', 'folder_dataset', 'video_dataset', 'synthetic_dataset', 'get_dataset',
            'write_example_tree']
 
-# %% ../nbs/02_datasets.ipynb #039186d7
-def _owndata(name: str):
-    "An object of bsdual.owndata (imported on first use: that module imports this one)."
-    import importlib
-    return getattr(importlib.import_module('bsdual.owndata'), name)
-
 # %% ../nbs/02_datasets.ipynb #fd5bfbbe
 def folder_dataset(root, split: str = 'train', labelled: bool = True, **kw):
     "Your pairs: ROOT/left/, ROOT/right/ (same names), optional disp/ and calibration."
-    return _owndata('FolderStereo')(root, split=split, labelled=labelled, **kw)
+    return FolderStereo(root, split=split, labelled=labelled, **kw)
 
 def video_dataset(root, split: str = 'train', labelled: bool = False, **kw):
     "The unlabelled pairs of a stereo video: side by side, top-bottom or two files (`VideoStereo`)."
-    return _owndata('VideoStereo')(root, split=split, labelled=labelled, **kw)
+    return VideoStereo(root, split=split, labelled=labelled, **kw)
 
 # %% ../nbs/02_datasets.ipynb #48c1d2e5
 _SYNTH_SEED = {'train': 0, 'val': 1, 'test': 2, 'pretrain': 3}
@@ -35,9 +32,7 @@ def synthetic_dataset(split: str = 'train', labelled: bool = True, cfg=None, n=N
                       width=None, seed=None, **kw):
     ("`bsdual.data.SyntheticStereo` (`FlyingShapes` for 'pretrain', the SceneFlow stand-in) sized "
      "by `cfg.synth_*`, one seed per split (and stream).")
-    from bsdual.data import SyntheticStereo, FlyingShapes
     if cfg is None:
-        from bsdual.config import load_preset
         cfg = load_preset('tiny')
     if split not in _SYNTH_SEED:
         raise DatasetError(f"synthetic: unknown split {split!r} ({', '.join(_SYNTH_SEED)})")
@@ -47,8 +42,7 @@ def synthetic_dataset(split: str = 'train', labelled: bool = True, cfg=None, n=N
             + (0 if labelled else 50))
     general = ((split == 'pretrain' and cfg.synth_pretrain_domain == 'general')
                or (split == 'train' and labelled and cfg.synth_label_domain == 'general'))
-    if general:                                 # natural textures + endoscopic scenes (lesson 19)
-        from bsdual.general import general_dataset
+    if general:                                 # natural textures + endoscopic scenes (lesson 01)
         return general_dataset(counts[split] if n is None else n, height or cfg.synth_h,
                                width or cfg.synth_w, cfg.max_disp, seed=seed, labelled=labelled)
     shapes = split == 'pretrain' or (split == 'train' and labelled
@@ -84,7 +78,7 @@ def write_example_tree(name: str, root, **kw) -> dict:
      "returns its truth.")
     fns = {'scared': example_scared, 'servct': example_servct, 'kitti2012': example_kitti2012,
            'eth3d': example_eth3d, 'sceneflow': example_sceneflow, 'middlebury': example_middlebury,
-           'folder': lambda root, **kw: _owndata('example_folder')(root, **kw)}
+           'folder': example_folder}
     key = str(name).lower().replace('-', '').replace('_', '')
     if key not in fns:
         raise DatasetError(f"write_example_tree: no example for {name!r} "

@@ -11,25 +11,26 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
-from .config import Config
+from .config import Config, convert_foreign
 from .data import collate
 from .datasets import get_dataset
 
 # %% auto #0
-__all__ = ['DATASETS', 'PLAIN', 'LOG_KEYS', 'TrainSetupError', 'IndexStream', 'EpochItems', 'shard_loader', 'RunData',
+__all__ = ['DATASETS', 'PLAIN', 'LOG_KEYS', 'TrainSetupError', 'mix_seed', 'IndexStream', 'EpochItems', 'shard_loader', 'RunData',
            'make_data', 'DistContext', 'resolve_device', 'setup_distributed', 'all_reduce', 'DistBatchNorm',
-           'convert_batchnorm', 'allreduce_grads', 'data_parallel', 'zero_touch', 'distribute', 'to_device', 'barrier',
-           'teardown', 'StepRunner', 'NonFiniteValue', 'check_outputs', 'nonfinite_grad', 'FirstNonFinite',
-           'DiskFullError', 'saved_size', 'disk_full_error', 'atomic_save', 'atomic_link', 'read_torch_file',
-           'load_checkpoint', 'rng_state', 'set_rng_state', 'cpu_state_dict', 'checkpoint_dict', 'save_checkpoint',
-           'restore_optim', 'check_resume', 'RunLog', 'read_log', 'compact_log', 'progress_bar']
+           'convert_batchnorm', 'allreduce_grads', 'allreduce_mean', 'allreduce_sum', 'data_parallel', 'zero_touch',
+           'distribute', 'to_device', 'barrier', 'teardown', 'StepRunner', 'NonFiniteValue', 'check_outputs',
+           'nonfinite_grad', 'FirstNonFinite', 'DiskFullError', 'saved_size', 'disk_full_error', 'atomic_save',
+           'atomic_link', 'CheckpointError', 'read_torch_file', 'load_checkpoint', 'rng_state', 'set_rng_state',
+           'cpu_state_dict', 'checkpoint_dict', 'save_checkpoint', 'restore_optim', 'check_resume', 'RunLog',
+           'read_log', 'compact_log', 'progress_bar']
 
 # %% ../nbs/92_engineering.ipynb #c43d4232
 class TrainSetupError(ValueError):
     "A training run that cannot start (bad stages, paths, data, devices or resume state)."
 
 # %% ../nbs/92_engineering.ipynb #2c2b49cf
-def _mix(*key) -> int:
+def mix_seed(*key) -> int:
     "A deterministic 63-bit seed from integers."
     h = 0x9E3779B97F4A7C15 & (2 ** 63 - 1)
     for k in key: h = (h * 1000003 + int(k) + 12345) % (2 ** 61 - 1)
@@ -47,7 +48,7 @@ class IndexStream:
     def perm(self, c: int) -> list[int]:
         "The permutation of cycle c."
         if c not in self._perms:
-            g = torch.Generator().manual_seed(_mix(*self.key, c))
+            g = torch.Generator().manual_seed(mix_seed(*self.key, c))
             self._perms = {c: torch.randperm(self.n, generator=g).tolist()}
         return self._perms[c]
 
@@ -250,7 +251,7 @@ def allreduce_grads(params, world: int):
         g.copy_(flat[i:i + g.numel()].view_as(g)); i += g.numel()
 
 # %% ../nbs/92_engineering.ipynb #aa01c988
-def _allreduce_mean(values: list[float], ctx: DistContext) -> list[float]:
+def allreduce_mean(values: list[float], ctx: DistContext) -> list[float]:
     "Mean of a list of floats over the processes."
     if not ctx.enabled or not values: return values
     t = torch.tensor(values, dtype=torch.float64,
@@ -259,7 +260,7 @@ def _allreduce_mean(values: list[float], ctx: DistContext) -> list[float]:
     return (t / ctx.world).tolist()
 
 # %% ../nbs/92_engineering.ipynb #44e53d00
-def _allreduce_sum(t: torch.Tensor, ctx: DistContext) -> torch.Tensor:
+def allreduce_sum(t: torch.Tensor, ctx: DistContext) -> torch.Tensor:
     "Sum of a tensor over the processes."
     if ctx.enabled:
         t = t.to(ctx.device if ctx.device.type == 'cuda' else 'cpu'); dist.all_reduce(t)
@@ -477,6 +478,10 @@ def atomic_link(src, dst) -> Path:
     os.replace(tmp, dst)
     return dst
 
+# %% ../nbs/92_engineering.ipynb #3e917eb3
+class CheckpointError(ValueError):
+    "A checkpoint file that cannot be used (missing, wrong format, other preset)."
+
 # %% ../nbs/92_engineering.ipynb #fbe009b0
 def read_torch_file(path, error=ValueError):
     ("`torch.load(path)` onto the CPU with weights_only=True; one `error` naming a missing or "
@@ -495,7 +500,6 @@ def load_checkpoint(path) -> dict:
     path = Path(path)
     ck = read_torch_file(path, TrainSetupError)
     if not (isinstance(ck, dict) and ck.get('format') == 'bsdual'):  # the authors' (lesson 17)
-        from bsdual.config import convert_foreign
         try: ck = convert_foreign(ck, path) or ck
         except ValueError as e: raise TrainSetupError(str(e)) from None
     if (not isinstance(ck, dict) or ck.get('format') != 'bsdual'

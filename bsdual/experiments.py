@@ -5,22 +5,27 @@
 # %% ../nbs/15_experiments.ipynb #5d5751f5
 from __future__ import annotations
 import argparse, json, math, os, sys, time
+from importlib.resources import files
 from pathlib import Path
 import numpy as np
 import torch
+from .baselines import baseline
 from .config import Config, add_config_args, config_from_args, load_preset
 from .datasets import get_dataset
-from .metrics import summarize, paired_ttest, disparity_metrics
-from .baselines import baseline
-from .predict import Predictor, evaluate
+from .dual import predict_pair
+from .metrics import (colorize_confidence, colorize_disparity, disparity_metrics,
+                            paired_ttest, summarize)
+from .predict import Predictor, evaluate, show_error_maps
+from .reconstruct import point_cloud, show_reconstruction, write_ply
+from .train import branch_seeds, from_denet, load_checkpoint, read_log, train
 
 # %% auto #0
 __all__ = ['VARIANTS', 'SINGLE', 'ALIAS', 'TABLES', 'DEMO_TABLE', 'KEYS', 'PICK_WAYS', 'AGG_KEYS', 'VARIANT_LABELS', 'TERMS',
-           'variants_for', 'train_base', 'train_variant', 'predictor', 'unlabelled_stats', 'pick_rows', 'benchmark',
-           'score', 'run_experiments', 'table_markdown', 'results_markdown', 'pick_summary', 'pick_markdown',
-           'parse_seeds', 'run_seeds', 'mdd', 'aggregate_seeds', 'multiseed_markdown', 'auroc', 'unlabelled_truth',
-           'pseudo_label_quality', 'label_curve', 'label_curve_markdown', 'label_curve_figure', 'confidence_levels',
-           'levels_markdown', 'error_figure', 'confidence_figure', 'curves_figure', 'terms_figure',
+           'variants_for', 'train_stages', 'train_base', 'train_variant', 'predictor', 'unlabelled_stats', 'pick_rows',
+           'benchmark', 'score', 'run_experiments', 'table_markdown', 'results_markdown', 'pick_summary',
+           'pick_markdown', 'parse_seeds', 'run_seeds', 'mdd', 'aggregate_seeds', 'multiseed_markdown', 'auroc',
+           'unlabelled_truth', 'pseudo_label_quality', 'label_curve', 'label_curve_markdown', 'label_curve_figure',
+           'confidence_levels', 'levels_markdown', 'error_figure', 'confidence_figure', 'curves_figure', 'terms_figure',
            'reconstruction_figure', 'write_report', 'committed', 'multiseed_note', 'demo', 'demo_parser', 'demo_main']
 
 # %% ../nbs/15_experiments.ipynb #ab17f56a
@@ -66,9 +71,8 @@ def variants_for(tables) -> list[str]:
     return [v for v in VARIANTS if v in need]
 
 # %% ../nbs/15_experiments.ipynb #a2eb0308
-def _train(cfg, out, stages, init=None, progress=True, reuse=True) -> Path:
+def train_stages(cfg, out, stages, init=None, progress=True, reuse=True) -> Path:
     "Run `bsdual.train.train` into `out` unless a finished `out/model.pt` exists; the model path."
-    from bsdual.train import train
     out = Path(out)
     if reuse and (out / 'model.pt').is_file(): return out / 'model.pt'
     if out.exists():                                        # an unfinished run: start it again
@@ -80,8 +84,8 @@ def _train(cfg, out, stages, init=None, progress=True, reuse=True) -> Path:
 def train_base(cfg: Config, out, progress=True, reuse=True) -> dict:
     "Pre-train a DEnet, then warm up two branches: {'pretrain': denet ckpt, 'warmup': dual ckpt}."
     out = Path(out)
-    pre = _train(cfg, out / 'pretrain', ('pretrain',), progress=progress, reuse=reuse)
-    warm = _train(cfg, out / 'warmup', ('warmup',), init=pre, progress=progress, reuse=reuse)
+    pre = train_stages(cfg, out / 'pretrain', ('pretrain',), progress=progress, reuse=reuse)
+    warm = train_stages(cfg, out / 'warmup', ('warmup',), init=pre, progress=progress, reuse=reuse)
     return {'pretrain': pre, 'warmup': warm}
 
 # %% ../nbs/15_experiments.ipynb #eff746a6
@@ -90,9 +94,9 @@ def train_variant(cfg: Config, name: str, out, base: dict, progress=True, reuse=
      "(`separate`: its own warm-up).")
     vcfg = cfg.replace(**VARIANTS[name])
     if name == 'separate':
-        return _train(vcfg, Path(out) / name, ('warmup', 'semi'), init=base['pretrain'],
+        return train_stages(vcfg, Path(out) / name, ('warmup', 'semi'), init=base['pretrain'],
                       progress=progress, reuse=reuse)
-    return _train(vcfg, Path(out) / name, ('semi',), init=base['warmup'], progress=progress,
+    return train_stages(vcfg, Path(out) / name, ('semi',), init=base['warmup'], progress=progress,
                   reuse=reuse)
 
 # %% ../nbs/15_experiments.ipynb #24bd6267
@@ -107,7 +111,6 @@ def predictor(path, name: str, device=None) -> Predictor:
 @torch.no_grad()
 def unlabelled_stats(p: Predictor, ds) -> dict:
     "SCU (sum over `ds` of each pair's mean confidence) and the mean |D_a - D_b| of a dual model."
-    from bsdual.dual import predict_pair
     branches = p.model.branches if p.kind == 'dual' else (p.model,)
     scu, dis, picks = 0.0, [], [0, 0]
     for i in range(len(ds)):
@@ -128,7 +131,6 @@ def _scores(d, s) -> dict:
 @torch.no_grad()
 def pick_rows(p: Predictor, ds) -> list[dict]:
     "Per pair of a dual model: each branch, the confident pick, the oracle pick, per-pixel fusion."
-    from bsdual.dual import predict_pair
     rows = []
     for i in range(len(ds)):
         s = ds[i]
@@ -466,7 +468,6 @@ def unlabelled_truth(cfg: Config):
 @torch.no_grad()
 def pseudo_label_quality(path, cfg: Config) -> dict:
     "Each branch of checkpoint `path` on the unlabelled pairs, scored against their hidden GT."
-    from bsdual.dual import predict_pair
     p, ds = Predictor.from_checkpoint(path), unlabelled_truth(cfg)
     rows = {b: [] for b in 'ab'}
     for i in range(len(ds)):
@@ -544,8 +545,6 @@ def label_curve_figure(curve: dict, methods=('none', 'both')):
 @torch.no_grad()
 def confidence_levels(root, seed: int, cfg: Config, n: int = 8) -> dict:
     "Mean K_a and K_b on n test pairs at initialisation, after warm-up and after the semi stage."
-    from bsdual.dual import predict_pair
-    from bsdual.train import load_checkpoint, from_denet, branch_seeds
     root, cfg = Path(root), cfg.replace(seed=seed)
     test = get_dataset('synthetic', split='test', cfg=cfg)
     pre = load_checkpoint(root / 'runs' / 'pretrain' / 'model.pt')
@@ -590,7 +589,6 @@ def _disp(method, res, data, i, cfg):
 
 def error_figure(res, data, cfg, methods, index=0):
     "Fig. 6 style: |error| maps of `methods` on one test pair."
-    from bsdual.predict import show_error_maps
     names = {**_labels(res), **VARIANT_LABELS}
     return show_error_maps(data['test'][index],
                            {names.get(m, m): _disp(m, res, data, index, cfg) for m in methods})
@@ -599,8 +597,6 @@ def error_figure(res, data, cfg, methods, index=0):
 def confidence_figure(res, data, method='both', index=0):
     "Fig. 9 style: disparity and confidence of both branches on one unlabelled pair."
     import matplotlib.pyplot as plt
-    from bsdual.dual import predict_pair
-    from bsdual.metrics import colorize_disparity, colorize_confidence
     p = Predictor.from_checkpoint(res['methods'][method]['checkpoint'])
     s = data['unlabelled'][index]
     with torch.no_grad(): r = predict_pair(p.model.branches, s['left'], s['right'])
@@ -622,7 +618,6 @@ def confidence_figure(res, data, method='both', index=0):
 def curves_figure(out, variants=('none', 'both')):
     "Validation MAE, SCU and branch disagreement per epoch of the semi stage of `variants`."
     import matplotlib.pyplot as plt
-    from bsdual.train import read_log
     fig, ax = plt.subplots(1, 3, figsize=(9.5, 3.3))
     for v in variants:
         ev = [r for r in read_log(Path(out) / 'runs' / v / 'log.jsonl')
@@ -644,7 +639,6 @@ def terms_figure(out, variants=('none', 'both'), smooth: int = 8):
     ("Each loss term of the semi stage per step (moving average), for `variants`: "
      "curves that compare.")
     import matplotlib.pyplot as plt
-    from bsdual.train import read_log
     fig, ax = plt.subplots(2, 3, figsize=(9.5, 5.4))                 # 5 terms, the legend 6th
     ax = ax.ravel()
     for v in variants:
@@ -663,7 +657,6 @@ def terms_figure(out, variants=('none', 'both'), smooth: int = 8):
 def reconstruction_figure(res, data, method='both', index=0, out_ply=None):
     ("The point cloud of one test pair from GT and from `method`; "
      "optionally writes the prediction's PLY.")
-    from bsdual.reconstruct import point_cloud, write_ply, show_reconstruction
     s = data['test'][index]
     d = _disp(method, res, data, index,
               load_preset('tiny') if res is None else Config.from_dict(res['config']))
@@ -701,16 +694,14 @@ def write_report(res: dict, out, cfg: Config) -> Path:
 # %% ../nbs/15_experiments.ipynb #a17b54c3
 def committed(name: str):
     "A result file committed in the repository's experiments/ folder (None outside a clone)."
-    import bsdual
-    f = Path(bsdual.__file__).resolve().parents[1] / 'experiments' / name
+    f = Path(str(files('bsdual'))).resolve().parent / 'experiments' / name
     return json.loads(f.read_text()) if f.is_file() else None
 
 # %% ../nbs/15_experiments.ipynb #7cd6120a
 def multiseed_note() -> str:
     ("What the pre-registered study over seeds decided "
      "(experiments/claim/summary.md; '' outside a clone).")
-    import bsdual
-    f = Path(bsdual.__file__).resolve().parents[1] / 'experiments' / 'claim' / 'summary.md'
+    f = Path(str(files('bsdual'))).resolve().parent / 'experiments' / 'claim' / 'summary.md'
     if not f.is_file(): return ''
     return ('One run of the demo is one seed; the claim is decided over 8 seeds with its controls '
             '(lesson 15, `python -m bsdual.claim`, experiments/claim/):\n\n'

@@ -12,7 +12,7 @@ from torch.utils.weak import WeakIdKeyDictionary
 from torch.utils.checkpoint import checkpoint
 from .precision import autocast_dtype, keep_float32, to_float32
 from .features import ConvBN, Conv1x1
-from .cost_volume import _check, concat_parts, concat_volume
+from .cost_volume import check_pair, concat_parts, concat_volume
 from .denet import DEnet
 from .confnet import Confnet, Branch, offset_free
 
@@ -273,7 +273,7 @@ def _band_block(W: int, D: int) -> int:
 
 def gwc_band(fl, fr, D: int, groups: int, block: int | None = None) -> torch.Tensor:
     "C_group of Eq. 2 as a strided view [B, G, H, nb, T, D] of a blocked band product (x = kT + i)."
-    _check(fl, fr, D)
+    check_pair(fl, fr, D)
     B, C, H, W = fl.shape
     if C % groups: raise ValueError(f"channels ({C}) must be divisible by groups ({groups})")
     T = block or _band_block(W, D)                           # left columns per block

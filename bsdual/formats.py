@@ -15,13 +15,14 @@ from torch.utils.data import Dataset
 from .data import stereo_Q
 
 # %% auto #0
-__all__ = ['SCARED_CALIB_NAMES', 'SCARED_SUBJECTS', 'SCARED_TEST_SUBJECTS', 'SERVCT_COLOURS', 'DatasetError', 'read_pfm',
-           'write_pfm', 'image_to_tensor', 'read_image', 'read_png16', 'write_png16', 'read_kitti_disp',
-           'write_kitti_disp', 'read_filestorage', 'write_filestorage', 'read_calib_txt', 'read_kitti_calib',
-           'q_matrix', 'make_sample', 'StereoDataset', 'example_scene', 'read_scared_depth', 'write_scared_depth',
-           'read_scared_calib', 'stereo_rectify', 'rectify_pair', 'depth_to_disparity', 'depth_to_disparity_remap',
-           'scared_subjects', 'SCARED', 'example_scared', 'warp_by_disp', 'servct_masks', 'SERVCT', 'example_servct',
-           'KITTI2012', 'example_kitti2012', 'ETH3D', 'Middlebury', 'example_eth3d', 'example_middlebury', 'SceneFlow',
+__all__ = ['IMAGE_EXTS', 'SCARED_CALIB_NAMES', 'SCARED_SUBJECTS', 'SCARED_TEST_SUBJECTS', 'SERVCT_COLOURS', 'DatasetError',
+           'existing_file', 'existing_dir', 'first_file', 'read_pfm', 'write_pfm', 'decode_image', 'image_to_tensor',
+           'read_image', 'read_png16', 'write_png16', 'read_kitti_disp', 'write_kitti_disp', 'read_filestorage',
+           'write_filestorage', 'read_calib_txt', 'read_kitti_calib', 'q_matrix', 'make_sample', 'StereoDataset',
+           'example_scene', 'read_scared_depth', 'write_scared_depth', 'read_scared_calib', 'stereo_rectify',
+           'rectify_pair', 'depth_to_disparity', 'depth_to_disparity_remap', 'scared_subjects', 'count_frames',
+           'SCARED', 'example_scared', 'warp_by_disp', 'servct_masks', 'SERVCT', 'example_servct', 'KITTI2012',
+           'example_kitti2012', 'ETH3D', 'Middlebury', 'example_eth3d', 'example_middlebury', 'SceneFlow',
            'example_sceneflow']
 
 # %% ../nbs/94_formats.ipynb #dd2b846d
@@ -29,21 +30,21 @@ class DatasetError(ValueError):
     "A dataset file or folder that is missing, malformed or inconsistent (the message names it)."
 
 # %% ../nbs/94_formats.ipynb #49f9ced2
-def _file(p, what: str = 'file') -> Path:
+def existing_file(p, what: str = 'file') -> Path:
     "`p` as a Path if it is a file, else a `DatasetError`."
     p = Path(p)
     if not p.is_file(): raise DatasetError(f'{p}: {what} not found')
     return p
 
 # %% ../nbs/94_formats.ipynb #8fcf7f31
-def _dir(p, what: str = 'folder') -> Path:
+def existing_dir(p, what: str = 'folder') -> Path:
     "`p` as a Path if it is a folder, else a `DatasetError`."
     p = Path(p)
     if not p.is_dir(): raise DatasetError(f'{p}: {what} not found')
     return p
 
 # %% ../nbs/94_formats.ipynb #89246dc4
-def _first(folder: Path, names, what: str) -> Path:
+def first_file(folder: Path, names, what: str) -> Path:
     "The first of `names` that is a file in `folder`, else an error listing them all."
     for n in names:
         if (folder/n).is_file(): return folder/n
@@ -54,7 +55,7 @@ _PFM_HEAD = re.compile(rb'(P[Ff])\s+(\S+)\s+(\S+)\s+(\S+?)(\r\n|\s)')
 
 def read_pfm(path) -> np.ndarray:
     "A PFM file as float32 `[H, W]` ('Pf') or `[H, W, 3]` ('PF'), top row first, inf/NaN kept."
-    path = _file(path, 'PFM file')
+    path = existing_file(path, 'PFM file')
     data = path.read_bytes()
     m = _PFM_HEAD.match(data[:256])
     if not data.startswith((b'PF', b'Pf')) or m is None:
@@ -94,9 +95,9 @@ def write_pfm(path, a, little_endian: bool = True) -> Path:
     return path
 
 # %% ../nbs/94_formats.ipynb #f29395c2
-def _decode(path, what: str = 'image') -> np.ndarray:
+def decode_image(path, what: str = 'image') -> np.ndarray:
     "cv2.imread(path, IMREAD_UNCHANGED), with clear errors for missing or undecodable files."
-    path = _file(path, what)
+    path = existing_file(path, what)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise DatasetError(f'{path}: cannot decode the {what} (corrupt or not an image)')
@@ -116,15 +117,18 @@ def image_to_tensor(img: np.ndarray, source: str = 'image') -> torch.Tensor:
     else: raise DatasetError(f'{source}: expected an 8- or 16-bit image, got {img.dtype}')
     return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))   # [3, H, W]
 
+# %% ../nbs/94_formats.ipynb #e930d0aa
+IMAGE_EXTS = ('.png', '.jpg', '.jpeg', '.bmp', '.tif', '.tiff', '.ppm', '.pgm')
+
 # %% ../nbs/94_formats.ipynb #d58dc9dc
 def read_image(path) -> torch.Tensor:
     "An 8/16-bit PNG/JPG (grey, RGB, RGBA) as float32 RGB `[3, H, W]` in [0, 1]."
-    return image_to_tensor(_decode(path), str(path))
+    return image_to_tensor(decode_image(path), str(path))
 
 # %% ../nbs/94_formats.ipynb #357c3992
 def read_png16(path, scale: float = 256.0, what: str = '16-bit PNG') -> np.ndarray:
     "A single-channel uint16 PNG as float32 `value / scale` `[H, W]` (0 stays 0)."
-    img = _decode(path, what)
+    img = decode_image(path, what)
     if img.dtype != np.uint16 or img.ndim != 2:
         raise DatasetError(f'{path}: expected a single-channel 16-bit PNG, got {img.dtype} with '
                            f'shape {img.shape}')
@@ -194,7 +198,7 @@ def _require(calib: dict, path, keys) -> dict:
 def read_filestorage(path, required=()) -> dict:
     ("An OpenCV FileStorage calibration (YAML with `%YAML:1.0`, or JSON) as {key: "
      "array/float/str}.")
-    path = _file(path, 'calibration file')
+    path = existing_file(path, 'calibration file')
     if path.suffix.lower() == '.json':
         try: return _require({k: _json_value(v) for k, v in json.loads(path.read_text()).items()},
                              path, required)
@@ -229,7 +233,7 @@ def write_filestorage(path, values: dict) -> Path:
 # %% ../nbs/94_formats.ipynb #f2cbfaba
 def read_calib_txt(path, required=('cam0', 'baseline')) -> dict:
     "A Middlebury/ETH3D `calib.txt` (`key=value`, matrices `[a b c; d e f; g h i]`) as a dict."
-    path = _file(path, 'calib.txt')
+    path = existing_file(path, 'calib.txt')
     out = {}
     for i, line in enumerate(path.read_text().splitlines(), 1):
         if not line.strip(): continue
@@ -245,7 +249,7 @@ def read_calib_txt(path, required=('cam0', 'baseline')) -> dict:
 # %% ../nbs/94_formats.ipynb #dfd9992e
 def read_kitti_calib(path, required=('P0', 'P1', 'P2', 'P3')) -> dict:
     "A KITTI `calib/xxxxxx.txt` as {'P0': 3x4, ...} float64 arrays."
-    path = _file(path, 'KITTI calibration')
+    path = existing_file(path, 'KITTI calibration')
     out = {}
     for i, line in enumerate(path.read_text().splitlines(), 1):
         if ':' not in line: continue
@@ -368,7 +372,7 @@ SCARED_TEST_SUBJECTS = (8, 9)
 def read_scared_depth(path) -> np.ndarray:
     ("A SCARED depth TIFF as float32 [H, W, 3] (X, Y, Z mm, left camera frame), NaN where unknown "
      "(NaN or z <= 0).")
-    path = _file(path, 'SCARED depth TIFF')
+    path = existing_file(path, 'SCARED depth TIFF')
     try: xyz = tifffile.imread(str(path))
     except Exception as e: raise DatasetError(f'{path}: cannot read the TIFF ({e})') from None
     if xyz.ndim != 3 or xyz.shape[2] != 3:
@@ -488,7 +492,7 @@ def scared_subjects(split: str = 'train', fold=None):
     raise DatasetError(f"scared: unknown split {split!r} (train, val (needs fold), test, all)")
 
 # %% ../nbs/94_formats.ipynb #b2fbc8f1
-def _video_frames(path: Path) -> int:
+def count_frames(path: Path) -> int:
     "Number of frames of a video (counted by decoding when the container does not say)."
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened(): raise DatasetError(f'{path}: cannot open the video')
@@ -531,17 +535,18 @@ def _scared_items(found: dict, want, keyframes, source: str, labelled: bool, mis
             if k not in kfs: raise DatasetError(f'{found[s]}: no keyframe_{k} folder')
             kf = kfs[k]
             it = {'name': f'dataset_{s}/keyframe_{k}', 'subject': s, 'dir': kf,
-                  'calib': _first(kf, SCARED_CALIB_NAMES, 'SCARED calibration')}
+                  'calib': first_file(kf, SCARED_CALIB_NAMES, 'SCARED calibration')}
             if source == 'video':
                 it['video'] = kf/'data'/'rgb.mp4'
                 if not it['video'].is_file(): skipped.append(str(it['video'])); continue
                 items.append(it); continue
-            it['left'], it['right'] = (_file(kf/'Left_Image.png', 'left image'),
-                                       _file(kf/'Right_Image.png', 'right image'))
+            it['left'], it['right'] = (existing_file(kf/'Left_Image.png', 'left image'),
+                                       existing_file(kf/'Right_Image.png', 'right image'))
             if labelled:
                 it['depth'] = kf/'left_depth_map.tiff'
                 if not it['depth'].is_file():
-                    if missing_gt == 'error': _file(it['depth'], 'SCARED depth TIFF (ground truth)')
+                    if missing_gt == 'error':
+                        existing_file(it['depth'], 'SCARED depth TIFF (ground truth)')
                     skipped.append(str(it['depth'])); continue
             items.append(it)
     return items, skipped
@@ -554,7 +559,7 @@ class SCARED(StereoDataset):
                  keyframes=None, fold=None, source=None, frames_per_subject=250,
                  alpha: float = 0.0, right_gt: bool = True, missing_gt: str = 'skip',
                  gt: str = 'splat'):
-        root = _dir(root, 'SCARED root folder')
+        root = existing_dir(root, 'SCARED root folder')
         self.alpha, self.right_gt, self.gt, self._cache = alpha, right_gt, gt, OrderedDict()
         source = source or ('keyframes' if labelled else 'video')
         _check_scared_options(gt, source, labelled, missing_gt)
@@ -588,7 +593,7 @@ def _scared_frames(self: SCARED, kf_items, per_subject):
     out = []
     for s in sorted({it['subject'] for it in kf_items}):
         allf = [(it, j) for it in kf_items if it['subject'] == s
-                for j in range(_video_frames(it['video']))]
+                for j in range(count_frames(it['video']))]
         pick = (range(len(allf)) if per_subject is None or per_subject >= len(allf) else
                 np.unique(np.linspace(0, len(allf) - 1, int(per_subject)).round().astype(int)))
         out += [{**allf[i][0], 'frame': allf[i][1],
@@ -617,7 +622,7 @@ def _scared_load(self: SCARED, it) -> dict:
     "Sample `it` (a keyframe or a video frame): the rectified pair and, labelled, its disparity."
     if 'video' in it: L, R = self._read_frame(it); src = f"{it['video']} frame {it['frame']}"
     else:
-        L, R = _decode(it['left'], 'left image'), _decode(it['right'], 'right image')
+        L, R = decode_image(it['left'], 'left image'), decode_image(it['right'], 'right image')
         src = f"{it['left']} / {it['right']}"
     if L.shape != R.shape:
         raise DatasetError(f'{src}: left/right size mismatch: {L.shape[1]}x{L.shape[0]} vs '
@@ -739,20 +744,21 @@ def _servct_items(root: Path, experiments, reference: str, labelled: bool) -> li
     "One item per pair of `experiments`: its images, calibration and (labelled) reference files."
     items = []
     for e in experiments:
-        ex = _dir(root/f'Experiment_{e}', 'SERV-CT experiment folder')
+        ex = existing_dir(root/f'Experiment_{e}', 'SERV-CT experiment folder')
         ref = next((ex/n for n in (f'Ground_truth_{reference}', f'Reference_{reference}')
                     if (ex/n).is_dir()), None)
         if labelled and ref is None:
             if reference != 'CT': continue            # only Experiment_2 has the RGB reference
             raise DatasetError(f'{ex}: no Ground_truth_{reference} or Reference_{reference} folder')
-        for lp in sorted(_dir(ex/'Left_rectified', 'Left_rectified folder').glob('*.png')):
+        for lp in sorted(existing_dir(ex/'Left_rectified', 'Left_rectified folder').glob('*.png')):
             i = lp.stem
             it = {'name': f'Experiment_{e}/{i}', 'left': lp,
-                  'right': _file(ex/'Right_rectified'/lp.name, 'right image'),
-                  'calib': _file(ex/'Rectified_calibration'/f'{i}.json', 'SERV-CT calibration')}
+                  'right': existing_file(ex/'Right_rectified'/lp.name, 'right image'),
+                  'calib': existing_file(ex/'Rectified_calibration'/f'{i}.json',
+                                         'SERV-CT calibration')}
             if labelled:
-                it['disp'] = _file(ref/'Disparity'/lp.name, 'SERV-CT disparity PNG')
-                it['occ'] = _file(ref/'OcclusionL'/lp.name, 'SERV-CT occlusion image')
+                it['disp'] = existing_file(ref/'Disparity'/lp.name, 'SERV-CT disparity PNG')
+                it['occ'] = existing_file(ref/'OcclusionL'/lp.name, 'SERV-CT occlusion image')
                 it['depthR'], it['occR'] = ref/'DepthR'/lp.name, ref/'OcclusionR'/lp.name
             items.append(it)
     return items
@@ -762,7 +768,7 @@ class SERVCT(StereoDataset):
     "SERV-CT rectified pairs with CT (or RGB) reference disparity, All/Noc masks and calibration."
     def __init__(self, root, split: str = 'test', labelled: bool = True, experiments=(1, 2),
                  pairs=None, fold=None, reference: str = 'CT', right_gt: bool = True):
-        root = _dir(root, 'SERV-CT root folder')
+        root = existing_dir(root, 'SERV-CT root folder')
         if split not in ('train', 'val', 'test', 'all'):
             raise DatasetError(f"servct: unknown split {split!r} (train, val, test, all)")
         self.right_gt = right_gt
@@ -788,7 +794,7 @@ def _servct_load(self: SERVCT, it) -> dict:
     L, R = read_image(it['left']), read_image(it['right'])
     kw = dict(f=f, baseline=B, doffs=doffs, Q=Q, source=src)
     if not self.labelled: return make_sample(it['name'], L, R, **kw)
-    occ = _decode(it['occ'], 'SERV-CT occlusion image')
+    occ = decode_image(it['occ'], 'SERV-CT occlusion image')
     if occ.ndim != 3 or occ.shape[2] < 3:
         raise DatasetError(f"{it['occ']}: expected a colour (BGR) occlusion image, got shape "
                            f"{occ.shape}")
@@ -802,7 +808,7 @@ def _servct_load(self: SERVCT, it) -> dict:
         z = read_png16(it['depthR'], 256.0, 'SERV-CT depth PNG')
         with np.errstate(divide='ignore', invalid='ignore'):
             dr = np.where(z > 0, f * B / z - doffs, np.nan)
-        vr = servct_masks(_decode(it['occR'], 'SERV-CT occlusion image'))[0]
+        vr = servct_masks(decode_image(it['occR'], 'SERV-CT occlusion image'))[0]
     return make_sample(it['name'], L, R, d, all_, noc, dr, vr, **kw)
 
 SERVCT.load = _servct_load
@@ -853,18 +859,18 @@ class KITTI2012(StereoDataset):
      "unlabelled frames.")
     def __init__(self, root, split: str = 'train', labelled: bool = True, ids=None,
                  color: bool = True, frames=None):
-        root = _dir(root, 'KITTI 2012 root folder')
+        root = existing_dir(root, 'KITTI 2012 root folder')
         sub = {'train': 'training', 'test': 'testing'}.get(split)
         if sub is None: raise DatasetError(f"kitti2012: unknown split {split!r} (train, test)")
         if labelled and sub == 'testing':
             raise DatasetError(f'{root/sub}: KITTI testing has no ground truth (use '
                                'labelled=False)')
-        base = _dir(root/sub, f'KITTI {sub} folder')
+        base = existing_dir(root/sub, f'KITTI {sub} folder')
         names = (('colored_0', 'colored_1') if color and (base/'colored_0').is_dir()
                  else ('image_0', 'image_1'))
         self.cams = ('P2', 'P3') if names[0] == 'colored_0' else ('P0', 'P1')
-        ld, rd = (_dir(base/names[0], f'KITTI {names[0]} folder'),
-                  _dir(base/names[1], f'KITTI {names[1]} folder'))
+        ld, rd = (existing_dir(base/names[0], f'KITTI {names[0]} folder'),
+                  existing_dir(base/names[1], f'KITTI {names[1]} folder'))
         frames = ('10',) if labelled else tuple(frames or ('10', '11'))
         keep = (None if ids is None
                 else {f'{int(i):06d}' if str(i).isdigit() else str(i) for i in ids})
@@ -873,11 +879,11 @@ class KITTI2012(StereoDataset):
             i, fr = lp.stem.rsplit('_', 1)
             if fr not in frames or (keep is not None and i not in keep): continue
             it = {'name': f'{sub}/{lp.stem}', 'left': lp,
-                  'right': _file(rd/lp.name, 'KITTI right image'),
-                  'calib': _file(base/'calib'/f'{i}.txt', 'KITTI calibration')}
+                  'right': existing_file(rd/lp.name, 'KITTI right image'),
+                  'calib': existing_file(base/'calib'/f'{i}.txt', 'KITTI calibration')}
             if labelled:
-                it['occ'], it['noc'] = (_file(base/'disp_occ'/lp.name, 'KITTI disp_occ PNG'),
-                                        _file(base/'disp_noc'/lp.name, 'KITTI disp_noc PNG'))
+                it['occ'] = existing_file(base/'disp_occ'/lp.name, 'KITTI disp_occ PNG')
+                it['noc'] = existing_file(base/'disp_noc'/lp.name, 'KITTI disp_noc PNG')
             items.append(it)
         super().__init__(items, labelled, root)
 
@@ -953,7 +959,7 @@ def _middlebury_sample(name, im0, im1, calib, disp0=None, mask=None, disp1=None,
     if d.ndim == 3: d = d[..., 0]
     noc = None
     if mask is not None:
-        m = _decode(mask, 'mask0nocc.png')
+        m = decode_image(mask, 'mask0nocc.png')
         noc = (m if m.ndim == 2 else m[..., 0]) == 255
     dr = None
     if disp1 is not None:
@@ -965,25 +971,25 @@ class ETH3D(StereoDataset):
     ("ETH3D two-view: grey pairs (as 3 channels), disp0GT.pfm (inf = unknown), mask0nocc == 255 -> "
      "valid_noc.")
     def __init__(self, root, split: str = 'train', labelled: bool = True, scenes=None):
-        root = _dir(root, 'ETH3D root folder')
+        root = existing_dir(root, 'ETH3D root folder')
         sub = {'train': 'two_view_training', 'test': 'two_view_test'}.get(split)
         if sub is None: raise DatasetError(f"eth3d: unknown split {split!r} (train, test)")
         if labelled and split == 'test':
             raise DatasetError(f'{root/sub}: ETH3D two_view_test has no ground truth (use '
                                'labelled=False)')
-        base = _dir(root/sub, f'ETH3D {sub} folder')
+        base = existing_dir(root/sub, f'ETH3D {sub} folder')
         items = []
         for sd in sorted(p for p in base.iterdir() if p.is_dir()):
             if scenes is not None and sd.name not in scenes: continue
-            it = {'name': f'{sub}/{sd.name}', 'im0': _file(sd/'im0.png', 'ETH3D im0.png'),
-                  'im1': _file(sd/'im1.png', 'ETH3D im1.png'),
-                  'calib': _file(sd/'calib.txt', 'ETH3D calib.txt')}
+            it = {'name': f'{sub}/{sd.name}', 'im0': existing_file(sd/'im0.png', 'ETH3D im0.png'),
+                  'im1': existing_file(sd/'im1.png', 'ETH3D im1.png'),
+                  'calib': existing_file(sd/'calib.txt', 'ETH3D calib.txt')}
             if labelled:
                 gd = root/f'{sub}_gt'/sd.name
                 gd = (gd if (gd/'disp0GT.pfm').is_file() or not (sd/'disp0GT.pfm').is_file()
                       else sd)                               # GT unpacked beside the images
-                it['disp0'], it['mask'] = (_file(gd/'disp0GT.pfm', 'ETH3D disp0GT.pfm'),
-                                           _file(gd/'mask0nocc.png', 'ETH3D mask0nocc.png'))
+                it['disp0'], it['mask'] = (existing_file(gd/'disp0GT.pfm', 'ETH3D disp0GT.pfm'),
+                                           existing_file(gd/'mask0nocc.png', 'ETH3D mask0nocc.png'))
             items.append(it)
         super().__init__(items, labelled, root)
 
@@ -996,7 +1002,7 @@ class Middlebury(StereoDataset):
     ("Middlebury scenes: im0/im1, disp0.pfm (or disp0GT.pfm; inf = unknown), optional disp1.pfm "
      "and mask0nocc.png.")
     def __init__(self, root, split: str = 'train', labelled: bool = True, scenes=None):
-        root = _dir(root, 'Middlebury root folder')
+        root = existing_dir(root, 'Middlebury root folder')
         if split not in ('train', 'test', 'all'):
             raise DatasetError(f"middlebury: unknown split {split!r} (train, test, all)")
         dirs = ([root] if (root/'im0.png').is_file() else
@@ -1008,10 +1014,10 @@ class Middlebury(StereoDataset):
             if (split == 'train' and is_test) or (split == 'test' and not is_test): continue
             if scenes is not None and sd.name not in scenes: continue
             it = {'name': '/'.join(rel) or sd.name, 'im0': sd/'im0.png',
-                  'im1': _file(sd/'im1.png', 'Middlebury im1.png'),
-                  'calib': _file(sd/'calib.txt', 'Middlebury calib.txt')}
+                  'im1': existing_file(sd/'im1.png', 'Middlebury im1.png'),
+                  'calib': existing_file(sd/'calib.txt', 'Middlebury calib.txt')}
             if labelled:
-                it['disp0'] = _first(sd, ('disp0.pfm', 'disp0GT.pfm'), 'Middlebury disparity')
+                it['disp0'] = first_file(sd, ('disp0.pfm', 'disp0GT.pfm'), 'Middlebury disparity')
                 it['mask'] = sd/'mask0nocc.png' if (sd/'mask0nocc.png').is_file() else None
                 it['disp1'] = sd/'disp1.pfm' if (sd/'disp1.pfm').is_file() else None
             items.append(it)
@@ -1081,7 +1087,7 @@ class SceneFlow(StereoDataset):
     "SceneFlow (FlyingThings3D, Monkaa, Driving): PNG pairs and left (and right) PFM disparity."
     def __init__(self, root, split: str = 'train', labelled: bool = True, render: str = 'clean',
                  right_gt: bool = True):
-        root = _dir(root, 'SceneFlow root folder')
+        root = existing_dir(root, 'SceneFlow root folder')
         if split not in ('train', 'test', 'all'):
             raise DatasetError(f"sceneflow: unknown split {split!r} (train, test, all)")
         if render not in ('clean', 'final'):
@@ -1101,9 +1107,10 @@ class SceneFlow(StereoDataset):
                 parts = list(rel.parts); parts[-2] = 'right'
                 it = {'name': '/'.join([b.relative_to(root).as_posix(),
                                         *rel.with_suffix('').parts]).lstrip('./'),
-                      'left': lp, 'right': _file(b/fd/Path(*parts), 'SceneFlow right image')}
+                      'left': lp,
+                      'right': existing_file(b/fd/Path(*parts), 'SceneFlow right image')}
                 if labelled:
-                    it['disp'] = _file(b/'disparity'/rel.with_suffix('.pfm'),
+                    it['disp'] = existing_file(b/'disparity'/rel.with_suffix('.pfm'),
                                        'SceneFlow disparity PFM')
                     it['disp_r'] = b/'disparity'/Path(*parts).with_suffix('.pfm')
                 items.append(it)

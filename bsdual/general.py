@@ -4,106 +4,36 @@
 
 # %% ../nbs/19_general.ipynb #fa632cc2
 from __future__ import annotations
-import functools, json, math, time
+import argparse, json, math, time
 from pathlib import Path
 import numpy as np
 import cv2
 import torch
 from torch.utils.data import Dataset
-from .data import FlyingShapes, SyntheticStereo, DataError
+from .adapt import adapt, label_free_signals
+from .baselines import baseline
+from .config import load_preset, run_cli
+from .data import (FlyingShapes, HELD_OUT_TEXTURES, Interleave, NaturalShapes,
+                         SyntheticStereo, TRAIN_TEXTURES, general_dataset, natural_texture,
+                         texture_image)
+from .datasets import get_dataset, synthetic_dataset
+from .dual import predict_pair
+from .experiments import auroc, parse_seeds
+from .metrics import summarize
+from .models import (MODELS_ENV, default_model, format_card, list_models, model_card,
+                           model_path, models_dir, register_model)
+from .pairs import write_disp
+from .predict import Predictor, evaluate, load_checkpoint
+from .rectify import to_u8
+from .scale import predict_scaled
+from .train import train_main
 
 # %% auto #0
-__all__ = ['TRAIN_TEXTURES', 'HELD_OUT_TEXTURES', 'OTHER_CAMERA', 'STUDY_KEYS', 'GENERAL_COMMAND', 'GENERAL_DESCRIPTION',
-           'texture_image', 'natural_texture', 'NaturalShapes', 'Interleave', 'general_dataset', 'OtherEndoscope',
-           'motorcycle_pair', 'unseen_sets', 'at_scale', 'score', 'score_markdown', 'write_pairs', 'adaptation_study',
+__all__ = ['OTHER_CAMERA', 'STUDY_KEYS', 'GENERAL_COMMAND', 'GENERAL_DESCRIPTION', 'OtherEndoscope', 'motorcycle_pair',
+           'unseen_sets', 'at_scale', 'score', 'score_markdown', 'write_pairs', 'adaptation_study',
            'adaptation_control', 'teachers', 'summarize_study', 'control_summary', 'control_markdown', 'study_markdown',
-           'build_general', 'compare_models', 'load_general_cfg', 'general_parser', 'general_main']
-
-# %% ../nbs/19_general.ipynb #15e23e7f
-TRAIN_TEXTURES = ('astronaut', 'camera', 'cell', 'chelsea', 'coins', 'grass', 'gravel',
-                  'hubble_deep_field', 'page', 'retina', 'rocket', 'text', 'clock', 'grace_hopper')
-HELD_OUT_TEXTURES = ('coffee', 'brick', 'moon', 'immunohistochemistry')
-
-@functools.lru_cache(maxsize=None)
-def texture_image(name: str) -> np.ndarray:
-    "A bundled photograph as float32 RGB [h, w, 3] in [0, 1] (scikit-image data, or matplotlib's)."
-    if name == 'grace_hopper':
-        import matplotlib.cbook
-        with matplotlib.cbook.get_sample_data('grace_hopper.jpg') as f:
-            img = cv2.imdecode(np.frombuffer(f.read(), np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
-    else:
-        import skimage.data
-        fn = getattr(skimage.data, name, None)
-        if fn is None: raise DataError(f'texture_image: scikit-image has no image {name!r}')
-        img = np.asarray(fn())
-    img = img.astype(np.float32) / (255.0 if img.dtype == np.uint8 else 1.0)
-    if img.ndim == 2: img = np.repeat(img[..., None], 3, 2)
-    return np.ascontiguousarray(img[..., :3])
-
-# %% ../nbs/19_general.ipynb #3a42f2b9
-def natural_texture(rng, U, Y, names=TRAIN_TEXTURES) -> np.ndarray:
-    "A photograph laid on the surface grid U, Y [H, N] (scaled, rotated, tinted): [3, H, N]."
-    img = texture_image(names[int(rng.integers(len(names)))])
-    h, w = img.shape[:2]
-    s, a = math.exp(rng.uniform(math.log(0.4), math.log(2.0))), rng.uniform(0, 2 * math.pi)
-    x0, y0 = rng.uniform(0, w), rng.uniform(0, h)
-    c, si = math.cos(a), math.sin(a)
-    mx = (x0 + s * (c * U - si * Y)).astype(np.float32)          # image column of a surface point
-    my = (y0 + s * (si * U + c * Y)).astype(np.float32)          # image row
-    tex = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)   # [H, N, 3]
-    tint = rng.uniform(0.5, 1.2, 3).astype(np.float32)
-    k = rng.uniform(0.6, 1.6)                                    # contrast around the mean
-    m = tex.mean((0, 1), keepdims=True)
-    tex = (m + k * (tex - m)) * tint
-    return np.clip(tex, 0, 1).transpose(2, 0, 1).astype(np.float32)
-
-# %% ../nbs/19_general.ipynb #bf7f7b4b
-class NaturalShapes(FlyingShapes):
-    "FlyingShapes whose layers wear photographs (probability `natural`) or procedural textures."
-    def __init__(self, *args, textures=TRAIN_TEXTURES, natural: float = 0.75, **kw):
-        super().__init__(*args, **kw)
-        if not 0 <= natural <= 1:
-            raise DataError(f'NaturalShapes: natural={natural!r} must be in [0, 1]')
-        self.textures, self.natural = tuple(textures), float(natural)
-        for t in self.textures: texture_image(t)                 # a missing image fails here, once
-
-    def texture(self, rng, U, Y, W):
-        "A photograph (probability `natural`) or FlyingShapes' procedural texture."
-        if rng.random() < self.natural: return natural_texture(rng, U, Y, self.textures)
-        return super().texture(rng, U, Y, W)
-
-    def __getitem__(self, i: int) -> dict:
-        "Sample i, named as a natural-texture pair."
-        s = super().__getitem__(i)
-        s['name'] = s['name'].replace('flyingshapes', 'naturalshapes')
-        return s
-
-# %% ../nbs/19_general.ipynb #fe507982
-class Interleave(Dataset):
-    "Several datasets as one, item i taken from part i mod k (so every prefix is balanced)."
-    def __init__(self, parts):
-        self.parts = list(parts)
-        if not self.parts: raise DataError('Interleave: no datasets given')
-        self.n = sum(len(p) for p in self.parts)
-        self.index = [(j, k) for k in range(max(len(p) for p in self.parts))
-                      for j, p in enumerate(self.parts) if k < len(p)]
-
-    def __len__(self): return self.n
-
-    def __getitem__(self, i: int) -> dict:
-        "Item i of the interleaved sequence."
-        j, k = self.index[i]
-        return self.parts[j][k]
-
-# %% ../nbs/19_general.ipynb #cf636ccd
-def general_dataset(n: int, height: int, width: int, max_disp: float, seed: int = 0,
-                    labelled: bool = True, textures=TRAIN_TEXTURES) -> Interleave:
-    "The generalisation mix: n pairs, half NaturalShapes, half synthetic endoscopic scenes."
-    na = (n + 1) // 2
-    kw = dict(labelled=labelled)
-    parts = [NaturalShapes(na, height, width, max_disp, seed=seed, textures=textures, **kw)]
-    if n - na: parts.append(SyntheticStereo(n - na, height, width, max_disp, seed=seed + 7, **kw))
-    return Interleave(parts)
+           'build_general', 'compare_models', 'load_general_cfg', 'general_parser', 'general_main', 'card_metrics',
+           'models_parser', 'models_main']
 
 # %% ../nbs/19_general.ipynb #e54bfc5d
 OTHER_CAMERA = dict(cast=(1.12, 0.92, 0.78), gamma=0.8, vignette=0.45, blur=0.9, noise=0.03,
@@ -158,7 +88,6 @@ def motorcycle_pair() -> dict:
 # %% ../nbs/19_general.ipynb #4c34f71f
 def unseen_sets(cfg, n: int = 32) -> dict:
     "The test sets of the card: name -> dataset (none of them seen in training)."
-    from bsdual.datasets import synthetic_dataset
     h, w, S, s0 = cfg.synth_h, cfg.synth_w, cfg.max_disp, cfg.seed * 1000
     return {'endoscopic test': synthetic_dataset('test', cfg=cfg, n=n),
             'unseen textures': NaturalShapes(n, h, w, S, seed=s0 + 500, textures=HELD_OUT_TEXTURES,
@@ -168,8 +97,7 @@ def unseen_sets(cfg, n: int = 32) -> dict:
 
 # %% ../nbs/19_general.ipynb #e568f91d
 def at_scale(P, scale='auto'):
-    "A method (left, right) -> disparity [H, W] that predicts with `predict_scaled` (lesson 18)."
-    from bsdual.owndata import predict_scaled
+    "A method (left, right) -> disparity [H, W] that predicts with `predict_scaled` (lesson 22)."
     def run(l, r):
         return predict_scaled(P, l, r, scale, warn=False)['disp'].numpy().astype(np.float32)
     return run
@@ -177,8 +105,6 @@ def at_scale(P, scale='auto'):
 # %% ../nbs/19_general.ipynb #81a023ab
 def score(method, sets: dict, limit: int | None = None) -> dict:
     "Mean EPE, >3 px (also counting holes as errors), density and pair count of a method per set."
-    from bsdual.predict import evaluate
-    from bsdual.metrics import summarize
     out = {}
     for k, ds in sets.items():
         s = summarize(evaluate(method, ds, k, limit=limit, progress=False))
@@ -203,13 +129,12 @@ def score_markdown(table: dict) -> str:
 # %% ../nbs/19_general.ipynb #1898e7b7
 def write_pairs(ds, root, n: int | None = None) -> Path:
     "A labelled dataset as a folder dataset: left/, right/ (PNG), disp/ (.npy, NaN where unknown)."
-    from bsdual.owndata import write_disp, _u8
     root = Path(root)
     for i in range(len(ds) if n is None else min(n, len(ds))):
         s, name = ds[i], f'pair_{i:04d}'
         for side in ('left', 'right'):
             (root / side).mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(root / side / f'{name}.png'), _u8(s[side]))
+            cv2.imwrite(str(root / side / f'{name}.png'), to_u8(s[side]))
         write_disp(root / 'disp' / f'{name}.npy',
                    np.where(s['valid'].numpy(), s['disp'].numpy(), np.nan).astype(np.float32))
     return root
@@ -217,8 +142,6 @@ def write_pairs(ds, root, n: int | None = None) -> Path:
 # %% ../nbs/19_general.ipynb #3b8396d8
 def _start(model, checkpoint):
     "The checkpoint a study starts from (a file, or a registered model) and its Config."
-    from bsdual.owndata import model_path
-    from bsdual.predict import load_checkpoint
     init = Path(checkpoint) if checkpoint is not None else model_path(model)
     return init, load_checkpoint(init)[1]
 
@@ -234,7 +157,6 @@ def _folder_once(root: Path, ds) -> Path:
 # %% ../nbs/19_general.ipynb #4366f859
 def _adapt_seed(run: Path, unlabelled: Path, init: Path, seed: int, **kw) -> dict:
     "One `bsdual adapt` run at `seed` (resumed if it was interrupted); its report."
-    from bsdual.owndata import adapt
     return adapt(run, unlabelled, checkpoint=init, overrides={'seed': int(seed)},
                  resume=(run / 'log.jsonl').exists(), **kw)
 
@@ -262,9 +184,6 @@ def adaptation_control(out, seeds=(0, 1, 2, 3, 4), model: str | None = None, che
                        n_pairs: int = 80, holdout: int = 5, epochs: int = 2, device=None,
                        progress: bool = True) -> dict:
     "The same adaptation on clean-camera pairs: OUT/control/seed-*, scored on the target."
-    from bsdual.owndata import label_free_signals
-    from bsdual.datasets import get_dataset
-    from bsdual.predict import Predictor
     out = Path(out)
     init, cfg = _start(model, checkpoint)
     size, target = (cfg.synth_h, cfg.synth_w, cfg.max_disp), out / 'target'
@@ -290,8 +209,6 @@ def adaptation_control(out, seeds=(0, 1, 2, 3, 4), model: str | None = None, che
 # %% ../nbs/19_general.ipynb #b6a04ccd
 def teachers(P, ds, n: int | None = None) -> dict:
     "Both branches of a dual Predictor on labelled pairs: EPE, > 3 px, confidently wrong, AUROC."
-    from bsdual.dual import predict_pair
-    from bsdual.experiments import auroc
     acc = {b: [] for b in 'ab'}
     for i in range(len(ds) if n is None else min(n, len(ds))):
         s = ds[i]
@@ -388,9 +305,6 @@ GENERAL_DESCRIPTION = ('The generalisation model (preset general, S = 96): pre-t
 def build_general(out='runs/general', resume: bool = False, registry=None, name: str = 'general',
                   default: bool = True, device=None, progress: bool = True, n: int = 32) -> dict:
     "Train the preset `general` (resumable), score it on the unseen sets, register it: the card."
-    from bsdual.train import train_main
-    from bsdual.owndata import register_model
-    from bsdual.predict import Predictor
     out = Path(out)
     if not (out / 'model.pt').exists() or resume:
         argv = ['--preset', 'general', '--out', str(out)] + ['--resume'] * resume
@@ -405,8 +319,6 @@ def build_general(out='runs/general', resume: bool = False, registry=None, name:
 # %% ../nbs/19_general.ipynb #9d82429c
 def compare_models(out, n: int = 32, device=None) -> dict:
     "The bundled models and SGM on the unseen sets: OUT/eval.json and eval.md."
-    from bsdual.predict import Predictor
-    from bsdual.baselines import baseline
     sets = unseen_sets(load_general_cfg(), n)
     G = Predictor.pretrained('general', device=device)
     T = Predictor.pretrained('tiny-demo', device=device)
@@ -422,7 +334,6 @@ def compare_models(out, n: int = 32, device=None) -> dict:
 # %% ../nbs/19_general.ipynb #dda63f0a
 def load_general_cfg():
     "The preset `general` (the unseen sets are drawn at its size and S)."
-    from bsdual.config import load_preset
     return load_preset('general')
 
 # %% ../nbs/19_general.ipynb #aa6169dd
@@ -459,8 +370,6 @@ def general_parser():
 # %% ../nbs/19_general.ipynb #9f1669bf
 def _general(argv) -> int:
     "The body of `bsdual general`."
-    from bsdual.experiments import parse_seeds
-    from bsdual.owndata import format_card
     a = general_parser().parse_args(argv)
     if a.cmd == 'build':
         card = build_general(a.out, a.resume, a.registry, a.name, not a.no_default, a.device,
@@ -485,5 +394,120 @@ def _general(argv) -> int:
 def general_main(argv=None) -> int:
     "`bsdual general ...`; user errors are one line and exit status 2."
     import sys
-    from bsdual.owndata import _cli
-    return _cli(_general, argv, 'bsdual general')
+    return run_cli(_general, argv, 'bsdual general')
+
+# %% ../nbs/19_general.ipynb #7e7c1292
+def card_metrics(checkpoint, n: int | None = None, device=None) -> dict:
+    "Mean EPE and >3 px of a checkpoint on its preset's synthetic test split and on FlyingShapes."
+    P = Predictor.from_checkpoint(checkpoint, device=device)
+    c = P.cfg
+    n = n or c.synth_test
+    sets = {
+        'synthetic_test': synthetic_dataset('test', cfg=c, n=n),
+        'flyingshapes_unseen': FlyingShapes(
+            n, c.synth_h, c.synth_w, c.max_disp, seed=c.seed * 1000 + 400
+        ),
+    }
+    out = {}
+    for k, ds in sets.items():
+        s = summarize(evaluate(P, ds, k, progress=False))
+        out[k] = {
+            'epe': round(s['mae']['mean'], 3),
+            'out3': round(s['out3']['mean'], 2),
+            'n': len(ds),
+            'size': f'{c.synth_w}x{c.synth_h}',
+        }
+    return out
+
+# %% ../nbs/19_general.ipynb #a344f64f
+def _models_add_parser(sub) -> None:
+    "The options of `bsdual models add`, a subparser of `sub`."
+    a = sub.add_parser('add', help='register a checkpoint (copied into the registry)')
+    a.add_argument('checkpoint')
+    a.add_argument('--name', required=True)
+    a.add_argument('--default', action='store_true', help='make it the default model')
+    a.add_argument('--command', default=None, help='the exact command that trained it')
+    a.add_argument('--hardware', default=None, help='where it was trained [default: this machine]')
+    a.add_argument('--description', default='')
+    a.add_argument('--metrics', default=None, help='a JSON file of metrics for the card')
+    a.add_argument(
+        '--evaluate',
+        type=int,
+        default=0,
+        metavar='N',
+        help='measure the metrics on N synthetic test pairs of its preset',
+    )
+
+
+def models_parser() -> argparse.ArgumentParser:
+    "The options of `bsdual models`."
+    p = argparse.ArgumentParser(
+        prog='bsdual models',
+        description='The registry of trained models '
+        f'(bsdual/models/, or ${MODELS_ENV}) and their model cards.',
+    )
+    p.add_argument(
+        '--registry',
+        default=None,
+        help=f'registry folder [default: ${MODELS_ENV} or bsdual/models/]',
+    )
+    sub = p.add_subparsers(dest='cmd')
+    sub.add_parser('list', help='list the models (the default)')
+    s = sub.add_parser('show', help="print a model's card")
+    s.add_argument('name', nargs='?')
+    s = sub.add_parser('path', help="the verified checkpoint file of a model")
+    s.add_argument('name', nargs='?')
+    _models_add_parser(sub)
+    return p
+
+# %% ../nbs/19_general.ipynb #eb636fca
+def _models_list(registry) -> int:
+    "`bsdual models list`: one line per registered model."
+    cards, d = list_models(registry), models_dir(registry)
+    if not cards:
+        print(f'no models in {d}')
+        return 0
+    dflt = default_model(registry)
+    print(f'models in {d}:')
+    for c in cards:
+        ms = c.get('metrics', {})
+        m = ms.get('synthetic_test') or ms.get('endoscopic test') or {}   # lesson 23 / 19 cards
+        print(
+            f"  {'*' if c['name'] == dflt else ' '} {c['name']:20s} {c.get('kind', '?'):6s} "
+            f"preset {c.get('preset')} (S={c.get('max_disp')})  "
+            f"{c.get('size_bytes', 0) / 1e6:.1f} MB"
+            + (f"  synthetic test EPE {m['epe']}" if 'epe' in m else '')
+        )
+    print('(* = default)')
+    return 0
+
+# %% ../nbs/19_general.ipynb #f60fc240
+def _models_add(a) -> int:
+    "`bsdual models add`: register a checkpoint and print its card."
+    metrics = json.loads(Path(a.metrics).read_text()) if a.metrics else {}
+    if a.evaluate:
+        metrics.update(card_metrics(a.checkpoint, a.evaluate))
+    c = register_model(
+        a.checkpoint, a.name, a.registry, a.command, a.hardware, metrics, a.description, a.default
+    )
+    print(f"registered {c['name']} in {models_dir(a.registry)}\n{format_card(c)}")
+    return 0
+
+# %% ../nbs/19_general.ipynb #3e58a884
+def _models(argv) -> int:
+    "Body of `bsdual models`."
+    a = models_parser().parse_args(argv)
+    if a.cmd in (None, 'list'):
+        return _models_list(a.registry)
+    if a.cmd == 'show':
+        print(format_card(model_card(a.name, a.registry)))
+        return 0
+    if a.cmd == 'path':
+        print(model_path(a.name, a.registry))
+        return 0
+    return _models_add(a)
+
+# %% ../nbs/19_general.ipynb #075669ab
+def models_main(argv=None) -> int:
+    "`bsdual models [list | show NAME | path NAME | add CKPT --name NAME]`."
+    return run_cli(_models, argv, 'bsdual models')

@@ -9,26 +9,31 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from .config import Config, ConfigError, load_preset
+from .baselines import BASELINES, baseline
+from . import authors  # noqa: F401 (registers the authors' arch 'release', lesson 17)
+from .config import (ARCH_KEYS, Config, ConfigError, arch_module, convert_foreign,
+                           load_preset, run_cli)
+from .confnet import Branch
 from .data import pad_to_multiple, unpad
-from .metrics import (disparity_metrics, summarize, format_table, table_columns,
-                            scared_depth_protocol, colorize_disparity, colorize_error,
-                            colorize_confidence, error_legend, disp_to_depth)
-from .baselines import baseline, BASELINES
-from .reconstruct import point_cloud, write_ply, q_matrix
-from .datasets import read_image, write_kitti_disp, read_calib_txt, read_filestorage
+from .datasets import IMAGE_EXTS, get_dataset, read_image, write_kitti_disp
+from .denet import DEnet
+from .dual import DualBranch, predict_pair
+from .engine import CheckpointError, read_torch_file
+from . import fast  # appendix 90 (called as fast.x, so that a test can patch it)
+from .metrics import (colorize_confidence, colorize_disparity, colorize_error, disp_to_depth,
+                            disparity_metrics, error_legend, format_table, scared_depth_protocol,
+                            summarize, table_columns)
+from .models import model_path
+from .rectify import read_calib, rectification_check, unrectified_message
+from .scale import predict_scaled, saturation_message
 from .precision import PRECISIONS, resolve_precision
-from .engine import read_torch_file
+from .reconstruct import point_cloud, q_matrix, write_ply
 
 # %% auto #0
-__all__ = ['KINDS', 'ARCH_KEYS', 'IMAGE_EXTS', 'EVAL_SPLIT', 'CheckpointError', 'load_checkpoint', 'check_preset', 'build_model',
-           'save_checkpoint', 'default_device', 'Predictor', 'image_to_tensor', 'load_image', 'load_pair',
-           'folder_pairs', 'write_disp_png', 'save_prediction', 'read_calib', 'show_sample', 'show_error_maps',
-           'viewer', 'predict_parser', 'predict_main', 'evaluate', 'evaluate_parser', 'evaluate_main']
-
-# %% ../nbs/14_predict.ipynb #3e917eb3
-class CheckpointError(ValueError):
-    "A checkpoint file that cannot be used (missing, wrong format, other preset)."
+__all__ = ['KINDS', 'EVAL_SPLIT', 'load_checkpoint', 'check_preset', 'build_model', 'save_checkpoint', 'default_device',
+           'Predictor', 'image_to_tensor', 'load_image', 'load_pair', 'folder_pairs', 'write_disp_png',
+           'save_prediction', 'show_sample', 'show_error_maps', 'viewer', 'predict_parser', 'predict_main', 'evaluate',
+           'evaluate_parser', 'evaluate_main']
 
 # %% ../nbs/14_predict.ipynb #3e228d25
 KINDS = ('dual', 'branch', 'denet')
@@ -38,7 +43,6 @@ def load_checkpoint(path) -> tuple[dict, Config]:
     path = Path(path)
     ck = read_torch_file(path, CheckpointError)                # bsdual.engine (appendix 92)
     if not (isinstance(ck, dict) and ck.get('format') == 'bsdual'):   # the authors' (lesson 17)
-        from bsdual.config import convert_foreign
         ck = convert_foreign(ck, path) or ck
     if not isinstance(ck, dict) or ck.get('format') != 'bsdual':
         raise CheckpointError(f"checkpoint {path}: not a bsdual checkpoint (expected a dict with "
@@ -54,10 +58,6 @@ def load_checkpoint(path) -> tuple[dict, Config]:
     return ck, cfg
 
 # %% ../nbs/14_predict.ipynb #d66683ef
-ARCH_KEYS = ('max_disp', 'stage_channels', 'stage_blocks', 'concat_channels', 'groups',
-             'channels_3d', 'n_unets', 'attention', 'attention_reduction', 'confnet_channels',
-             'confnet_input', 'cost_head', 'arch', 'input_mean', 'input_std')
-
 def _desc(cfg: Config) -> str:
     "'tiny (S=48)'."
     return f'{cfg.name} (S={cfg.max_disp})'
@@ -73,16 +73,12 @@ def check_preset(path, ck_cfg: Config, cfg: Config):
 def build_model(kind: str, cfg: Config) -> torch.nn.Module:
     "An untrained model of `kind` ('dual', 'branch', 'denet') for `cfg`."
     if cfg.arch != 'bsdual':                          # another architecture (bsdual.config.ARCHS)
-        from bsdual.config import arch_module
         return arch_module(cfg.arch).build_model(kind, cfg)
     if kind == 'dual':
-        from bsdual.dual import DualBranch
         return DualBranch(cfg)
     if kind == 'branch':
-        from bsdual.confnet import Branch
         return Branch(cfg)
     if kind == 'denet':
-        from bsdual.denet import DEnet
         return DEnet(cfg)
     raise ValueError(f'unknown model kind {kind!r} (expected one of {", ".join(KINDS)})')
 
@@ -110,9 +106,8 @@ class Predictor:
             raise ValueError(f'unknown model kind {kind!r} (expected one of {", ".join(KINDS)})')
         self.cfg, self.kind, self.name = cfg, kind, name
         self.device = default_device(device)
-        from bsdual.fast import use_fast, retain_heap         # appendix 90: `fast` and `cpu_heap`
-        retain_heap(cfg.cpu_heap, self.device)
-        self.model = use_fast(model.to(self.device).eval(), cfg.fast)
+        fast.retain_heap(cfg.cpu_heap, self.device)
+        self.model = fast.use_fast(model.to(self.device).eval(), cfg.fast)
         dt = next(self.model.parameters()).dtype
         # precision None: the preset's key (auto: bfloat16 where the hardware has it; lesson 91)
         prec = cfg.precision if precision is None else precision
@@ -150,12 +145,10 @@ def _predictor_predict(self: Predictor, left, right) -> dict:
     r = (right[None] if squeeze else right).float().to(self.device)
     with self.precision.autocast():
         if self.kind in ('dual', 'branch'):
-            from bsdual.dual import predict_pair
-            if self.cfg.arch != 'bsdual':               # that architecture's own test protocol
-                from bsdual.config import arch_module
-                predict_pair = arch_module(self.cfg.arch).predict_pair
+            pp = (predict_pair if self.cfg.arch == 'bsdual'      # else that arch's own protocol
+                  else arch_module(self.cfg.arch).predict_pair)
             branches = self.model.branches if self.kind == 'dual' else (self.model,)
-            o = predict_pair(branches, l, r)
+            o = pp(branches, l, r)
             out = {'disp': o['disp'], 'conf': o['conf'], 'branch': o['branch']}
         else:
             lp, pads = pad_to_multiple(l, 16); rp, _ = pad_to_multiple(r, 16)
@@ -196,7 +189,6 @@ Predictor.predict_folder = _predictor_folder
 def _pretrained(cls, name: str | None = None, device=None, registry=None,
                 cfg: Config | None = None, precision: str | None = None) -> 'Predictor':
     "A registered model (default: the registry's default model), its SHA-256 checked first."
-    from bsdual.owndata import model_path
     return cls.from_checkpoint(model_path(name, registry), device=device, cfg=cfg,
                                precision=precision)
 
@@ -230,8 +222,6 @@ def load_pair(left_path, right_path):
     return l, r
 
 # %% ../nbs/14_predict.ipynb #d1d8b630
-IMAGE_EXTS = ('.png', '.jpg', '.jpeg', '.bmp', '.tif', '.tiff', '.ppm', '.pgm')
-
 def folder_pairs(left_dir, right_dir) -> list:
     "[(name, left_path, right_path)] for the image files with the same name in both folders."
     ld, rd = Path(left_dir), Path(right_dir)
@@ -286,31 +276,6 @@ def save_prediction(out_dir, name: str, result: dict, image=None, calib: dict | 
         files['conf'] = out / f'{name}_conf.png'
     if calib is not None: files.update(_save_geometry(out, name, d, image, calib, ply))
     return files
-
-# %% ../nbs/14_predict.ipynb #e2a50eb3
-def read_calib(path) -> dict:
-    ("A rectified calibration {f, baseline, doffs, cx, cy[, Q]} from calib.txt, FileStorage "
-     "YAML/XML/JSON or plain JSON.")
-    path = Path(path)
-    if path.suffix.lower() == '.txt':
-        c = read_calib_txt(path)
-        cam = np.asarray(c['cam0'], np.float64).reshape(3, 3)
-        return {'f': cam[0, 0], 'baseline': float(c['baseline']),
-                'doffs': float(c.get('doffs', 0.0)), 'cx': cam[0, 2], 'cy': cam[1, 2]}
-    c = read_filestorage(path)
-    if 'f' in c and 'baseline' in c:
-        return ({k: float(c[k]) for k in ('f', 'baseline', 'cx', 'cy') if k in c}
-                | {'doffs': float(c.get('doffs', 0.0))})
-    if 'P1' not in c or 'P2' not in c:
-        raise ValueError(f'calibration {path}: needs the rectified projections P1 and P2, or f '
-                         f'and baseline (an unrectified M1/D1/R/T calibration must be rectified '
-                         f'first); has {", ".join(sorted(c)) or "nothing"}')
-    P1 = np.asarray(c['P1'], np.float64).reshape(3, 4)
-    P2 = np.asarray(c['P2'], np.float64).reshape(3, 4)
-    f, cx, cy = P1[0, 0], P1[0, 2], P1[1, 2]
-    out = {'f': f, 'baseline': abs(P2[0, 3] / P2[0, 0]), 'doffs': P2[0, 2] - cx, 'cx': cx, 'cy': cy}
-    if 'Q' in c and np.shape(c['Q']) == (4, 4): out['Q'] = np.asarray(c['Q'], np.float64)
-    return out
 
 # %% ../nbs/14_predict.ipynb #22f251b1
 def _sample_panels(sample: dict, result: dict, d, has_gt: bool, vmax: float) -> list:
@@ -428,13 +393,6 @@ def _method(a, cfg: Config | None = None):
     max_disp = a.max_disp or (cfg.max_disp if cfg else 192)
     return baseline(a.method, max_disp)
 
-# %% ../nbs/14_predict.ipynb #e45c385c
-def _run(fn, argv, prog):
-    "Run a CLI body; user errors become one line on stderr and exit status 2."
-    try: return fn(argv)
-    except (ValueError, FileNotFoundError, OSError) as e:
-        print(f'{prog}: error: {e}', file=sys.stderr); return 2
-
 # %% ../nbs/14_predict.ipynb #45196130
 def predict_parser() -> argparse.ArgumentParser:
     "The options of `bsdual predict`."
@@ -502,8 +460,6 @@ def _predict(argv):
 # %% ../nbs/14_predict.ipynb #f61051a4
 def _predict_one(method, l, r, a, source: str) -> dict:
     "One pair: the rectification check and the scaled prediction, their warnings on stderr."
-    from bsdual.owndata import (rectification_check, unrectified_message, predict_scaled,
-                                saturation_message)
     warn = lambda m: print(f'bsdual predict: warning: {m}', file=sys.stderr)
     if not a.no_check and (c := rectification_check(l, r))['rectified'] is False:
         warn(unrectified_message(c, source))
@@ -515,7 +471,7 @@ def _predict_one(method, l, r, a, source: str) -> dict:
 # %% ../nbs/14_predict.ipynb #5c52b475
 def predict_main(argv=None) -> int:
     "`bsdual predict LEFT RIGHT --checkpoint CKPT --out DIR [...]`."
-    return _run(_predict, list(sys.argv[1:] if argv is None else argv), 'bsdual predict')
+    return run_cli(_predict, argv, 'bsdual predict')
 
 # %% ../nbs/14_predict.ipynb #3a1e42c2
 def evaluate(method, dataset, name: str = 'method', limit: int | None = None,
@@ -615,7 +571,6 @@ def _eval_meta(a, cfg: Config, method, label: str, summary: dict, skipped: list)
 def _evaluate(argv):
     "Body of `bsdual evaluate`."
     a = evaluate_parser().parse_args(argv)
-    from bsdual.datasets import get_dataset
     cfg = load_preset(a.preset) if a.preset else None
     method = _method(a, cfg)
     if isinstance(method, Predictor): cfg, mname = cfg or method.cfg, method.name
@@ -642,4 +597,4 @@ def _evaluate(argv):
 # %% ../nbs/14_predict.ipynb #344b8fc5
 def evaluate_main(argv=None) -> int:
     "`bsdual evaluate --checkpoint CKPT | --method sgm|stereo-ucl --data NAME [...]`."
-    return _run(_evaluate, list(sys.argv[1:] if argv is None else argv), 'bsdual evaluate')
+    return run_cli(_evaluate, argv, 'bsdual evaluate')

@@ -9,10 +9,11 @@ import numpy as np
 import cv2
 
 # %% auto #0
-__all__ = ['endoscopic_layers']
+__all__ = ['SS', 'noise_field', 'grain_field', 'invert_map', 'lerp_field', 'limit_slope', 'render_layer', 'compose_layers',
+           'endoscopic_layers', 'random_plane', 'random_shape', 'blob_field', 'colourful_texture']
 
 # %% ../nbs/93_renderer.ipynb #a72469a5
-_SS = 2  # surface-grid samples per pixel along u
+SS = 2  # surface-grid samples per pixel along u
 
 @functools.lru_cache(maxsize=64)
 def _gauss_basis(n: int, c: int, step: float, stride: int) -> np.ndarray:
@@ -21,41 +22,41 @@ def _gauss_basis(n: int, c: int, step: float, stride: int) -> np.ndarray:
     x = np.arange(n, dtype=np.float32)[:, None] / stride
     return np.exp(-0.5 * ((x - (np.arange(c, dtype=np.float32) - 2) * step) / step) ** 2)
 
-def _field(rng, H, N, scale):
+def noise_field(rng, H, N, scale):
     ("Smooth (C-infinity) random field, unit std, on the [H, N] surface grid, blobs about `scale` "
      "left-pixels wide.")
     step = max(scale / 3, 1.0)                        # random weights on a coarse lattice ...
-    ch, cw = math.ceil(H / step) + 5, math.ceil(N / _SS / step) + 5
+    ch, cw = math.ceil(H / step) + 5, math.ceil(N / SS / step) + 5
     g = rng.standard_normal((ch, cw)).astype(np.float32)
     # ... spread by separable Gaussians: Ky @ g @ Ku^T
     # (cv2.gemm: no BLAS thread pool to oversubscribe in workers)
     f = cv2.gemm(cv2.gemm(_gauss_basis(H, ch, step, 1), g, 1, None, 0),
-                 _gauss_basis(N, cw, step, _SS), 1, None, 0, flags=cv2.GEMM_2_T)
+                 _gauss_basis(N, cw, step, SS), 1, None, 0, flags=cv2.GEMM_2_T)
     return f / max(float(f.std()), 1e-6)
 
 # %% ../nbs/93_renderer.ipynb #167dfb09
-def _grain(rng, H, N):
+def grain_field(rng, H, N):
     "Fine texture grain (unit std, about 2 px), on the [H, N] surface grid."
-    g = cv2.GaussianBlur(rng.standard_normal((H, N // _SS)).astype(np.float32), (5, 5), 0.8)
+    g = cv2.GaussianBlur(rng.standard_normal((H, N // SS)).astype(np.float32), (5, 5), 0.8)
     return cv2.resize(g / max(float(g.std()), 1e-6), (N, H), interpolation=cv2.INTER_LINEAR)
 
 # %% ../nbs/93_renderer.ipynb #fe0d9b05
-def _invert(D, xq):
+def invert_map(D, xq):
     ("Per row y, the surface coordinate u with u - D(u, y) = xq[y] (D [H,N] piecewise linear, "
      "u - D increasing).")
     H, N = D.shape
-    u = np.arange(N, dtype=np.float64) / _SS
+    u = np.arange(N, dtype=np.float64) / SS
     xs = u[None] - D                                     # [H, N], increasing along each row
-    off = N / _SS + float(D.max()) + 4                   # rows stacked into one increasing sequence
+    off = N / SS + float(D.max()) + 4                   # rows stacked into one increasing sequence
     rows = np.arange(H, dtype=np.float64)[:, None] * off
     return np.interp((xq + rows).ravel(), (xs + rows).ravel(),
                      np.broadcast_to(u, (H, N)).ravel()).reshape(xq.shape)
 
 # %% ../nbs/93_renderer.ipynb #6434c2aa
-def _lerp(field, u):
+def lerp_field(field, u):
     "Fields [..., H, N] read at surface coordinates u [H, M] (linear along u) -> [..., H, M]."
     H, N = field.shape[-2:]
-    pos = u * _SS
+    pos = u * SS
     i0 = np.clip(np.floor(pos).astype(np.int64), 0, N - 2)
     w = (pos - i0).astype(np.float32)
     idx = i0 + np.arange(H)[:, None] * N
@@ -63,9 +64,9 @@ def _lerp(field, u):
     return flat[..., idx] * (1 - w) + flat[..., idx + 1] * w
 
 # %% ../nbs/93_renderer.ipynb #1b6daf89
-def _limit_slope(D, gmax=0.8):
+def limit_slope(D, gmax=0.8):
     "Shrink D about its mean so that dD/du <= gmax (keeps u - D increasing: no self-occlusion)."
-    g = float(np.diff(D, axis=1).max()) * _SS
+    g = float(np.diff(D, axis=1).max()) * SS
     if g <= gmax: return D
     m = D.mean()
     return m + (D - m) * (gmax / g)
@@ -78,7 +79,7 @@ def _tissue_disp(rng, U, Y, W, S, disp_range):
     a = rng.uniform(0, 2 * math.pi)
     shape = (rng.uniform(0.2, 0.8)
              * ((U - U.mean()) * math.cos(a) + (Y - Y.mean()) * math.sin(a)) / W)
-    shape += 0.35 * _field(rng, H, N, W / 2.5) + 0.12 * _field(rng, H, N, W / 6)
+    shape += 0.35 * noise_field(rng, H, N, W / 2.5) + 0.12 * noise_field(rng, H, N, W / 6)
     for _ in range(rng.integers(1, 4)):                # folds: smooth steps or ridges along curves
         px, py, b = rng.uniform(0, U.max()), rng.uniform(0, H), rng.uniform(0, math.pi)
         s, t = ((U - px) * math.cos(b) + (Y - py) * math.sin(b),
@@ -92,8 +93,8 @@ def _tissue_disp(rng, U, Y, W, S, disp_range):
     lo, hi = (S * rng.uniform(r0, r0 + 0.2 * (r1 - r0)),
               S * rng.uniform(r1 - 0.35 * (r1 - r0), r1))
     D = lo + (hi - lo) * shape
-    D = D * (1 + rng.uniform(0.0025, 0.005) * _field(rng, H, N, W / 28))   # micro-relief
-    return _limit_slope(D).astype(np.float32)
+    D = D * (1 + rng.uniform(0.0025, 0.005) * noise_field(rng, H, N, W / 28))   # micro-relief
+    return limit_slope(D).astype(np.float32)
 
 # %% ../nbs/93_renderer.ipynb #a9fb0633
 def _tissue_albedo(rng, H, N, W):
@@ -102,19 +103,19 @@ def _tissue_albedo(rng, H, N, W):
                     np.float32)[:, None, None]
     dark = np.array([rng.uniform(.45, .6), rng.uniform(.08, .15), rng.uniform(.12, .2)],
                     np.float32)[:, None, None]
-    blot = 1 / (1 + np.exp(-1.5 * _field(rng, H, N, W / 8))) * rng.uniform(0.2, 0.5)
-    alb = base * (1 + 0.08 * _field(rng, H, N, W / 4) + 0.03 * _grain(rng, H, N))
+    blot = 1 / (1 + np.exp(-1.5 * noise_field(rng, H, N, W / 8))) * rng.uniform(0.2, 0.5)
+    alb = base * (1 + 0.08 * noise_field(rng, H, N, W / 4) + 0.03 * grain_field(rng, H, N))
     alb = alb * (1 - blot) + dark * blot
     if rng.random() < 0.4:                                        # yellowish fat
-        fat = np.clip((_field(rng, H, N, W / 5) - 1.0) * 2, 0, 0.7)
+        fat = np.clip((noise_field(rng, H, N, W / 5) - 1.0) * 2, 0, 0.7)
         alb = alb * (1 - fat) + np.array([.9, .72, .45], np.float32)[:, None, None] * fat
-    canvas = np.zeros((H * _SS, N), np.float32)           # vessels, drawn at _SS x _SS resolution
+    canvas = np.zeros((H * SS, N), np.float32)           # vessels, drawn at SS x SS resolution
     for _ in range(rng.integers(3, 9)):
-        p, ang, pts = rng.uniform([0, 0], [N / _SS, H]), rng.uniform(0, 2 * math.pi), []
+        p, ang, pts = rng.uniform([0, 0], [N / SS, H]), rng.uniform(0, 2 * math.pi), []
         for _ in range(rng.integers(5, 12)):
             pts.append(p.copy()); ang += rng.normal(0, 0.5)
             p = p + W / 14 * np.array([math.cos(ang), math.sin(ang)])
-        pts = np.round(np.array(pts) * _SS * 4).astype(np.int32)  # 2 fractional bits (shift=2)
+        pts = np.round(np.array(pts) * SS * 4).astype(np.int32)  # 2 fractional bits (shift=2)
         cv2.polylines(canvas, [pts], False, float(rng.uniform(0.3, 0.8)),
                       int(rng.integers(2, 6)), cv2.LINE_AA, shift=2)
     va = cv2.resize(cv2.GaussianBlur(canvas, (5, 5), 1.0), (N, H), interpolation=cv2.INTER_AREA)
@@ -127,7 +128,7 @@ def _instrument(rng, U, Y, DT, W, H, S, f, B):
     ut, yt, phi = (rng.uniform(0.25, 0.75) * W, rng.uniform(0.25, 0.75) * H,
                    rng.uniform(0, 2 * math.pi))
     c, s = math.cos(phi), math.sin(phi)
-    d_tip = min(0.9 * S, float(DT[int(yt), int(ut * _SS)]) * rng.uniform(1.12, 1.35))
+    d_tip = min(0.9 * S, float(DT[int(yt), int(ut * SS)]) * rng.uniform(1.12, 1.35))
     k = min(0.25, max(0.0, 0.95 * S - d_tip) / math.hypot(W, H) * rng.uniform(0.3, 1.0))
     R = 2.5                                                        # shaft radius, mm
     def geom(u, y):
@@ -137,12 +138,12 @@ def _instrument(rng, U, Y, DT, W, H, S, f, B):
         q = np.where(t >= 0, rho ** 2, rho ** 2 + t ** 2) / rad ** 2
         return t, q, d_ax
     t, q, d_ax = geom(U, Y)
-    DI = _limit_slope(d_ax * (1 + R * d_ax / (f * B) * np.maximum(0, 1 - q))).astype(np.float32)
+    DI = limit_slope(d_ax * (1 + R * d_ax / (f * B) * np.maximum(0, 1 - q))).astype(np.float32)
     mask = lambda u, y: geom(u, y)[1] < 1
     tip_len = rng.uniform(1.0, 2.5) * R * d_tip / B
     metal = (t < tip_len).astype(np.float32)
     g = rng.uniform(0.08, 0.16) * (1 - metal) + rng.uniform(0.5, 0.65) * metal
-    alb = np.stack([g, g, g * 1.05]) * (1 + 0.02 * _grain(rng, *U.shape))
+    alb = np.stack([g, g, g * 1.05]) * (1 + 0.02 * grain_field(rng, *U.shape))
     return DI, mask, alb.astype(np.float32)
 
 # %% ../nbs/93_renderer.ipynb #c03e79ee
@@ -154,7 +155,7 @@ def _pow(x, p):
 def _shade(D, U, Y, f, B, cx, cy, light, p):
     ("Surface fields of one layer [H,N]: illumination, diffuse n.l, and each camera's highlight "
      "(spec_left, spec_right).")
-    Du, Dy = np.gradient(D, axis=1) * _SS, np.gradient(D, axis=0)
+    Du, Dy = np.gradient(D, axis=1) * SS, np.gradient(D, axis=0)
     uc, yc = U - cx, Y - cy
     # normal of the tangent plane (D affine <-> plane)
     nx, ny, nz = -Du, -Dy, -(D - Du * uc - Dy * yc) / f
@@ -175,10 +176,10 @@ def _shade(D, U, Y, f, B, cx, cy, light, p):
     return illum, diffuse, spec
 
 # %% ../nbs/93_renderer.ipynb #404e028c
-def _layer(D, col, spec_l, spec_r, W, mask=None):
+def render_layer(D, col, spec_l, spec_r, W, mask=None):
     ("One surface layer: D [H,N], left-view fields at the nodes [4,H,W], right-view fields on the "
      "grid [4,H,N], mask(u, y) or None.")
-    node = lambda a: a[..., :W * _SS:_SS]
+    node = lambda a: a[..., :W * SS:SS]
     return dict(D=D, L=np.concatenate([node(col + spec_l), node(spec_l)[None]]),
                 R=np.concatenate([col + spec_r, spec_r[None]]), mask=mask)
 
@@ -194,7 +195,7 @@ def _visible(layers, rows, yy, z, us):
     return np.argmax(zz, 0)
 
 # %% ../nbs/93_renderer.ipynb #1cc12c84
-def _compose_layers(layers, W):
+def compose_layers(layers, W):
     ("Both views of a layer stack (dicts D, L, R, mask, optional rows=(y0, y1); layer 0 unmasked): "
      "fL, fR [C,H,W], disp, valid, disp_r, valid_r [H,W].")
     H, n = layers[0]['D'].shape[0], len(layers)
@@ -203,22 +204,22 @@ def _compose_layers(layers, W):
     rows = [slice(*l.get('rows', (0, H))) for l in layers]  # a masked layer: only its rows
     top = lambda z, us: _visible(layers, rows, yy, z, us)   # the z-test on this stack
     # left view: the nodes u = x; right view: right pixel -> surface u
-    d_l = [l['D'][r, :W * _SS:_SS].astype(np.float64) for l, r in zip(layers, rows)]
-    u_r = [_invert(l['D'][r], xl[r]) for l, r in zip(layers, rows)]
+    d_l = [l['D'][r, :W * SS:SS].astype(np.float64) for l, r in zip(layers, rows)]
+    u_r = [invert_map(l['D'][r], xl[r]) for l, r in zip(layers, rows)]
     d_r = [u - xl[r] for u, r in zip(u_r, rows)]
     k_l, k_r = top(d_l, [xl[r] for r in rows]), top(d_r, u_r)  # z-test: larger disparity is closer
-    fL, fR, disp, disp_r = layers[0]['L'].copy(), _lerp(layers[0]['R'], u_r[0]), d_l[0], d_r[0]
+    fL, fR, disp, disp_r = layers[0]['L'].copy(), lerp_field(layers[0]['R'], u_r[0]), d_l[0], d_r[0]
     for j, (l, r) in enumerate(zip(layers[1:], rows[1:]), 1):
         a, b = k_l[r] == j, k_r[r] == j
         fL[:, r], fR[:, r] = (np.where(a, l['L'][:, r], fL[:, r]),
-                              np.where(b, _lerp(l['R'][:, r], u_r[j]), fR[:, r]))
+                              np.where(b, lerp_field(l['R'][:, r], u_r[j]), fR[:, r]))
         disp[r], disp_r[r] = np.where(a, d_l[j], disp[r]), np.where(b, d_r[j], disp_r[r])
     xr, ul = xl - disp, xl + disp_r             # where each view's match lands in the other
     valid, valid_r = xr >= 0, ul <= W - 1       # inside the other image
     if n > 1:                                   # ... and the other view shows the same layer there
-        u_x = [_invert(l['D'][r], xr[r]) for l, r in zip(layers, rows)]
+        u_x = [invert_map(l['D'][r], xr[r]) for l, r in zip(layers, rows)]
         valid = valid & (top(u_x, u_x) == k_l)
-        d_x = [_lerp(l['D'][r], ul[r]) for l, r in zip(layers, rows)]
+        d_x = [lerp_field(l['D'][r], ul[r]) for l, r in zip(layers, rows)]
         valid_r = valid_r & (top(d_x, [ul[r] for r in rows]) == k_r)
     return fL, fR, disp, valid, disp_r, valid_r
 
@@ -227,32 +228,33 @@ def endoscopic_layers(rng, H: int, W: int, S: float, f: float, B: float, cx: flo
                       disp_range=(0.15, 0.8), p_instrument: float = 0.5,
                       specular: bool = True) -> list:
     "The layers of one endoscopic scene (tissue, maybe an instrument), every draw from `rng`."
-    N = (W + int(math.ceil(S)) + 2) * _SS      # surface grid reaches S px past the right border
-    U, Y = np.meshgrid(np.arange(N, dtype=np.float32) / _SS, np.arange(H, dtype=np.float32))
+    N = (W + int(math.ceil(S)) + 2) * SS      # surface grid reaches S px past the right border
+    U, Y = np.meshgrid(np.arange(N, dtype=np.float32) / SS, np.arange(H, dtype=np.float32))
     light = np.array([B / 2, rng.uniform(-2, 2), 0], np.float32)
     par = dict(cone=rng.uniform(2, 6), falloff=rng.uniform(0.5, 1.2), shine=rng.uniform(120, 500))
     ks = rng.uniform(2.0, 4.0) * specular
-    wet = np.clip(0.6 + 0.5 * _field(rng, H, N, W / 5), 0, 1)
+    wet = np.clip(0.6 + 0.5 * noise_field(rng, H, N, W / 5), 0, 1)
     DT = _tissue_disp(rng, U, Y, W, S, disp_range)
     alb = _tissue_albedo(rng, H, N, W)
     ill, dif, (sl, sr) = _shade(DT, U, Y, f, B, cx, cy, light, par)
     amb = 0.15
     col = alb * ill * (amb + (1 - amb) * dif)                 # view-independent part [3, H, N]
     # auto-exposure, shared by both views
-    expo = 0.85 / max(float(np.percentile(col[0, :, :W * _SS], 98)), 1e-3)
-    layers = [_layer(DT, col * expo, expo * ill * ks * wet * sl, expo * ill * ks * wet * sr, W)]
+    expo = 0.85 / max(float(np.percentile(col[0, :, :W * SS], 98)), 1e-3)
+    shine = expo * ill * ks * wet
+    layers = [render_layer(DT, col * expo, shine * sl, shine * sr, W)]
     has_inst = rng.random() < p_instrument
     if has_inst:
         DI, mask, albI = _instrument(rng, U, Y, DT, W, H, S, f, B)
         illI, difI, (slI, srI) = _shade(DI, U, Y, f, B, cx, cy, light,
                                         dict(par, shine=rng.uniform(15, 40)))
         ksI = rng.uniform(1.0, 2.0) * specular
-        layers.append(_layer(DI, albI * illI * (amb + (1 - amb) * difI) * expo,
+        layers.append(render_layer(DI, albI * illI * (amb + (1 - amb) * difI) * expo,
                              expo * illI * ksI * slI, expo * illI * ksI * srI, W, mask))
     return layers
 
 # %% ../nbs/93_renderer.ipynb #24592049
-def _plane(rng, lo, hi, uc, yc, L, H, slanted):
+def random_plane(rng, lo, hi, uc, yc, L, H, slanted):
     "(d0, b, c) of a plane d0 + b (u - uc) + c (y - yc) that stays in [lo, hi] on [0, L] x [0, H]."
     d0 = rng.uniform(lo, hi)
     if not slanted: return d0, 0.0, 0.0
@@ -261,7 +263,7 @@ def _plane(rng, lo, hi, uc, yc, L, H, slanted):
     return d0, s * math.cos(a), s * math.sin(a)
 
 # %% ../nbs/93_renderer.ipynb #cac1fce4
-def _shape(rng, W, H):
+def random_shape(rng, W, H):
     ("A random shape: (centre u, centre y, radius of a bounding circle, mask(u, y) -> bool): "
      "ellipse, convex polygon or star blob.")
     uc, yc, r = (rng.uniform(-0.05, 1.05) * W, rng.uniform(-0.05, 1.05) * H,
@@ -290,20 +292,20 @@ def _shape(rng, W, H):
     return uc, yc, 1.45 * r, star
 
 # %% ../nbs/93_renderer.ipynb #bbc75359
-def _blobs(rng, H, N, sigma):
+def blob_field(rng, H, N, sigma):
     "Fine random blobs (unit std, about 2 sigma px wide) on the [H, N] surface grid."
-    g = cv2.GaussianBlur(rng.standard_normal((H, N // _SS)).astype(np.float32), (0, 0), sigma)
+    g = cv2.GaussianBlur(rng.standard_normal((H, N // SS)).astype(np.float32), (0, 0), sigma)
     return cv2.resize(g / max(float(g.std()), 1e-6), (N, H), interpolation=cv2.INTER_LINEAR)
 
 # %% ../nbs/93_renderer.ipynb #1cd8d99c
-def _colourful(rng, U, Y, W):
+def colourful_texture(rng, U, Y, W):
     ("A strong random texture [3, H, N]: blotches of 4 random colours, times a high-contrast "
      "pattern.")
     H, N = U.shape
     # a random 2x2 palette, mixed bilinearly by two fields
     cols = rng.uniform(0, 1, (2, 2, 3, 1, 1)).astype(np.float32)
     a, b = [1 / (1 + np.exp(-rng.uniform(1, 4)
-                             * _field(rng, H, N, W * float(rng.choice((0.04, 0.08, 0.16))))))
+                             * noise_field(rng, H, N, W * float(rng.choice((0.04, 0.08, 0.16))))))
             for _ in range(2)]
     alb = ((cols[0, 0] * (1 - a) + cols[0, 1] * a) * (1 - b)
            + (cols[1, 0] * (1 - a) + cols[1, 1] * a) * b)
@@ -312,6 +314,6 @@ def _colourful(rng, U, Y, W):
     wave = lambda b: np.sin(2 * math.pi * (U * math.cos(b) + Y * math.sin(b)) / per + ph)
     pat = (math.sqrt(2) * wave(a) if kind == 0
            else np.tanh(2 * wave(a)) * np.tanh(2 * wave(a + math.pi / 2)) if kind == 1
-           else _blobs(rng, H, N, rng.uniform(1.0, 2.5)))           # stripes, checks, fine blobs
+           else blob_field(rng, H, N, rng.uniform(1.0, 2.5)))      # stripes, checks, fine blobs
     alb = alb * (1 + rng.uniform(0.3, 0.6) * pat) * rng.uniform(0.6, 1.1)
     return np.clip(alb, 0, 1).astype(np.float32)

@@ -9,23 +9,27 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
-from .config import (Config, ConfigError, add_config_args, config_from_args,
-                           overrides_from_args, load_preset)
-from .data import AugmentedDataset, collate, reflective_mask, pad_to_multiple, unpad
+from . import authors  # noqa: F401 (registers the authors' arch 'release', lesson 17)
+from .config import (Config, ConfigError, add_config_args, arch_module, config_from_args,
+                           load_preset, overrides_from_args)
+from .data import AugmentedDataset, collate, pad_to_multiple, reflective_mask, unpad
 from .denet import DEnet
-from .losses import full_loss, self_loss, value_loss, head_weights, gt_valid
-from .dual import DualBranch, seeded_branch, branch_from_pretrained, predict_pair
+from .dual import DualBranch, branch_from_pretrained, predict_pair, seeded_branch
+from .engine import (DATASETS, DiskFullError, DistBatchNorm, DistContext, EpochItems,
+                           FirstNonFinite, IndexStream, NonFiniteValue, PLAIN, RunData, RunLog,
+                           StepRunner, TrainSetupError, all_reduce, allreduce_grads,
+                           allreduce_mean, allreduce_sum, atomic_link, atomic_save, barrier,
+                           check_outputs, check_resume, checkpoint_dict, compact_log,
+                           convert_batchnorm, cpu_state_dict, data_parallel, distribute,
+                           load_checkpoint, make_data, mix_seed, nonfinite_grad, progress_bar,
+                           read_log, resolve_device, restore_optim, rng_state, save_checkpoint,
+                           set_rng_state, setup_distributed, shard_loader, teardown, to_device,
+                           zero_touch)
+from . import fast  # appendix 90 (called as fast.x, so that a test can patch it)
+from .losses import full_loss, gt_valid, head_weights, self_loss, value_loss
+from .metrics import disparity_metrics
 from .precision import resolve_precision
 # the plumbing (appendix 92); also re-exported from here, where scripts and tests import it
-from .engine import (TrainSetupError, IndexStream, EpochItems, shard_loader, _mix, DATASETS,
-                           RunData, make_data, DistContext, resolve_device, setup_distributed,
-                           all_reduce, DistBatchNorm, convert_batchnorm, allreduce_grads,
-                           data_parallel, zero_touch, StepRunner, PLAIN, distribute, to_device,
-                           barrier, teardown, _allreduce_mean, _allreduce_sum, atomic_save,
-                           atomic_link, load_checkpoint, rng_state, set_rng_state, cpu_state_dict,
-                           checkpoint_dict, save_checkpoint, restore_optim, check_resume, RunLog,
-                           read_log, compact_log, progress_bar, DiskFullError, NonFiniteValue,
-                           check_outputs, nonfinite_grad, FirstNonFinite)
 _check_resume = check_resume                   # the older private name, still imported by tests
 
 # %% auto #0
@@ -78,7 +82,6 @@ def build_model(kind: str, cfg: Config, seeds=(1, 2)) -> nn.Module:
     ("A freshly (and reproducibly) initialised model of `kind`: denet (seeded by cfg.seed), "
      "branch or dual.")
     if cfg.arch != 'bsdual':                       # another architecture (bsdual.config.ARCHS)
-        from bsdual.config import arch_module
         return arch_module(cfg.arch).build_model(kind, cfg, seeds)
     if kind == 'dual': return DualBranch(cfg, seeds)
     if kind == 'branch': return seeded_branch(cfg, seeds[0])
@@ -213,7 +216,6 @@ def ema_update(teachers, students, decay: float):
 def _metrics(pred, gt, keep) -> tuple[float, float]:
     "(EPE, >3px %) of one sample over the `keep` pixels."
     try:
-        from bsdual.metrics import disparity_metrics
         r = disparity_metrics(pred, gt, keep)
         return r['mae'], r['out3']
     except ImportError:
@@ -232,7 +234,6 @@ def _chunks(ds, idx, size):
 def _predict(model, kind, left, right) -> dict:
     "Eval-mode prediction of a DEnet, a branch or a dual model (padded to a multiple of 16)."
     if kind != 'denet' and model.cfg.arch != 'bsdual':   # that architecture's own test protocol
-        from bsdual.config import arch_module
         pp = arch_module(model.cfg.arch).predict_pair
         return pp(model.branches if kind == 'dual' else (model,), left, right)
     if kind == 'dual': return predict_pair(model.branches, left, right)
@@ -255,7 +256,7 @@ def _val_scores(model, kind, data: RunData, cfg: Config, ctx: DistContext, batch
         for i in range(len(b['disp'])):
             epe, bad = _metrics(r['disp'][i].double().cpu(), b['disp'][i].double(), keep[i])
             if math.isfinite(epe): acc += torch.tensor([epe, bad, 1.0], dtype=torch.float64)
-    acc = _allreduce_sum(acc, ctx)
+    acc = allreduce_sum(acc, ctx)
     n = max(acc[2].item(), 1)
     return dict(val_epe=acc[0].item() / n, val_bad3=acc[1].item() / n, val_n=int(acc[2].item()))
 
@@ -272,7 +273,7 @@ def _unlabelled_scores(model, kind, data: RunData, ctx: DistContext, batch_size,
         dd = mean((r['disp_a'] - r['disp_b']).abs()) if 'disp_b' in r else torch.zeros_like(ka)
         cnt = torch.tensor(float(len(kb)), dtype=torch.float64)
         acc += torch.stack([kb.sum(), ka.sum(), kbb.sum(), dd.sum(), cnt])
-    acc = _allreduce_sum(acc, ctx)
+    acc = allreduce_sum(acc, ctx)
     out = dict(scu=acc[0].item(), scu_a=acc[1].item(), scu_b=acc[2].item(),
                unl_n=int(acc[4].item()), mean_conf=acc[0].item() / max(acc[4].item(), 1))
     if kind == 'dual': out['disagreement'] = acc[3].item() / max(acc[4].item(), 1)
@@ -297,7 +298,7 @@ def evaluate(model, kind: str, data: RunData, cfg: Config, ctx: DistContext = No
 def _record(losses: dict, terms: dict, ctx: DistContext) -> dict:
     "A step's log record, averaged over processes: terms and 'loss'; or {'_bad': (name, value)}."
     names, keys = list(losses), list(terms)
-    vals = _allreduce_mean([losses[n] for n in names] + [terms[k] for k in keys], ctx)
+    vals = allreduce_mean([losses[n] for n in names] + [terms[k] for k in keys], ctx)
     for n, v in zip(names, vals[:len(names)]):
         if not math.isfinite(v): return {'_bad': (n, v)}
     rec = dict(zip(keys, vals[len(names):]))
@@ -324,9 +325,8 @@ class Trainer:
 
     def prepare(self, model: nn.Module) -> nn.Module:
         "On the device; fast path and CPU heap per `cfg` (appendix 90); BN sync, DDP if several."
-        from bsdual.fast import use_fast, retain_heap       # appendix 90: `fast`, `cpu_heap`
-        retain_heap(self.cfg.cpu_heap, self.ctx.device)
-        model = use_fast(model.to(self.ctx.device, self.dtype), self.cfg.fast)
+        fast.retain_heap(self.cfg.cpu_heap, self.ctx.device)
+        model = fast.use_fast(model.to(self.ctx.device, self.dtype), self.cfg.fast)
         model, self.ddp = distribute(model, self.ctx, self.dtype)
         return model.train()
 
@@ -352,7 +352,7 @@ Trainer.steps_per_epoch = _steps_per_epoch
 def _streams(self: Trainer, stage: str) -> dict:
     "The augmented datasets and index streams a stage reads."
     cfg, sid = self.cfg, _STAGE_ID[stage]
-    aug = lambda ds, k: AugmentedDataset(ds, cfg, seed=_mix(cfg.seed, sid, k) % (2 ** 31))
+    aug = lambda ds, k: AugmentedDataset(ds, cfg, seed=mix_seed(cfg.seed, sid, k) % (2 ** 31))
     lab = self.data.pretrain if stage == 'pretrain' else self.data.labelled
     s = {'lab': (IndexStream(len(lab), cfg.seed, sid, 0, stage), aug(lab, 0))}
     if stage == 'semi':
@@ -530,7 +530,6 @@ def _load_init(cfg: Config, stages, init):
     init_ck = load_checkpoint(init) if init is not None else None
     init_arch = init_ck['config'].get('arch', 'bsdual') if init_ck is not None else 'bsdual'
     for arch in sorted({cfg.arch, init_arch} - {'bsdual'}):   # e.g. the authors' (lesson 17)
-        from bsdual.config import arch_module
         arch_module(arch).check_run(cfg, stages, init_ck, init)
     return init_ck
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+import bsdual.scale
 from bsdual import owndata as od
 from bsdual.cli import main as cli_main
 from bsdual.config import load_preset
@@ -62,7 +63,7 @@ def _pair_files(d, n=1, h=48, w=80, seed=0):
     for i in range(n):
         for side in ('left', 'right'):
             (d / side).mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(d / side / f'p{i}.png'), od._u8(ds[i][side]))
+            cv2.imwrite(str(d / side / f'p{i}.png'), od.to_u8(ds[i][side]))
     return ds
 
 
@@ -233,7 +234,7 @@ def test_predict_cli_scale_and_saturation_warning(run, tmp_path, capsys, monkeyp
     )['disp'].numpy()
     assert d.shape == (64, 96) and np.abs(d - want).max() <= 1 / 512 + 1e-5
     capsys.readouterr()
-    monkeypatch.setattr(od, 'SATURATION_P99', 0.0)  # every prediction saturates
+    monkeypatch.setattr(bsdual.scale, "SATURATION_P99", 0.0)  # every prediction saturates
     assert (
         predict_main(
             [
@@ -472,7 +473,7 @@ def _derectified(tmp_path):
 
 def test_rectify_a_derectified_pair(tmp_path, capsys):
     s, L, R, cal = _derectified(tmp_path)
-    assert od.rectification_check(od._u8(s['left']), od._u8(s['right']))['rectified'] is True
+    assert od.rectification_check(od.to_u8(s['left']), od.to_u8(s['right']))['rectified'] is True
     before = od.rectification_check(L, R)
     assert before['rectified'] is False and before['median_dy'] > 2
     js = tmp_path / 'stereo.json'  # plain JSON lists, as many tools write
