@@ -132,6 +132,7 @@ d = { 'settings': {'branch': 'main', 'doc_baseurl': '/', 'doc_host': '', 'git_ur
                               'bsdual.claim.run_seed': ('claim.html#run_seed', 'bsdual/claim.py'),
                               'bsdual.claim.score_model': ('claim.html#score_model', 'bsdual/claim.py'),
                               'bsdual.claim.seed_endpoints': ('claim.html#seed_endpoints', 'bsdual/claim.py'),
+                              'bsdual.claim.side_count': ('claim.html#side_count', 'bsdual/claim.py'),
                               'bsdual.claim.sign_flip_test': ('claim.html#sign_flip_test', 'bsdual/claim.py'),
                               'bsdual.claim.spearman': ('claim.html#spearman', 'bsdual/claim.py'),
                               'bsdual.claim.study_config': ('claim.html#study_config', 'bsdual/claim.py'),

@@ -25,7 +25,7 @@ __all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'LATER_KEYS', 'N_BINS', 'EN
            'score_model', 'teacher_quality', 'gradient_norms', 'diagnose_seed', 'code_commit', 'command_line',
            'point_dir', 'run_seed', 'sign_flip_test', 'bootstrap_ci', 'holm', 'spearman', 'pick_metrics', 'ece',
            'seed_endpoints', 'decide', 'compare', 'collect', 'claim_table', 'pick_table', 'teacher_table',
-           'diagnostics_table', 'findings', 'claim_sentence', 'reliability_figure', 'results_markdown',
+           'diagnostics_table', 'side_count', 'findings', 'claim_sentence', 'reliability_figure', 'results_markdown',
            'readme_summary', 'collect_round2', 'round2_table', 'round2_sentence', 'round2_replication',
            'round2_teachers', 'threshold_split', 'threshold_sentence', 'round2_not_run', 'round2_markdown',
            'write_results', 'load_results', 'report_markdown', 'claim_parser', 'claim_main']
@@ -423,14 +423,19 @@ def diagnostics_table(res: dict) -> str:
                      f"{v['grad_at_start']['ratio']:.3f} | {v['grad_at_end']['ratio']:.3f} |")
     return '\n'.join(lines)
 
+# %% ../nbs/95_claim.ipynb #a6c64470
+def side_count(c: dict) -> tuple[str, int]:
+    "('higher' or 'lower', the number of seeds whose difference has the mean's sign) of a test."
+    up = c['mean'] > 0
+    return ('higher' if up else 'lower'), sum((x > 0) if up else (x < 0) for x in c['diffs'])
+
 # %% ../nbs/95_claim.ipynb #b3a450c1
 def _sup_finding(res: dict) -> str:
     "The sentence on the dual branch against supervision alone, or '' if it was not compared."
     S, t = res['seeds'], res['tests'][PRIMARY]
     if 'sup' not in t: return ''
     c = t['sup']
-    side = 'higher' if c['mean'] > 0 else 'lower'
-    n = sum((x > 0) if c['mean'] > 0 else (x < 0) for x in c['diffs'])
+    side, n = side_count(c)
     return (f"Against supervision alone the dual branch's branch MAE is {side} in {n} of "
             f"{len(S)} seeds (mean {c['mean']:+.3f} px, 95 % CI [{c['ci'][0]:+.3f}, "
             f"{c['ci'][1]:+.3f}]; sign-flip p {_pv(c['p'])} unadjusted, "
@@ -715,8 +720,7 @@ def round2_replication(res: dict) -> str:
     v = str(ROUND2['semi_length'][2])
     if not fam['points'].get(v, {}).get('run'): return ''
     c, n = fam['tests'][PRIMARY][v]['sup'], len(res['seeds'])
-    side = 'higher' if c['mean'] > 0 else 'lower'
-    k = sum((x > 0) if c['mean'] > 0 else (x < 0) for x in c['diffs'])
+    side, k = side_count(c)
     return (f"**Round 1's in-domain comparison, rerun in round 2 on another machine** ({n} seeds, "
             f"new warm-ups; reported, not decided on): the dual branch's branch MAE is {side} than "
             f"supervision's in {k} of {n} seeds (dual - sup {c['mean']:+.3f} px, 95 % CI "
