@@ -7,9 +7,11 @@ from __future__ import annotations
 from torch.utils.data import Dataset
 from .config import load_preset
 from .data import FlyingShapes, SyntheticStereo, general_dataset
-# the readers, writers and loaders of appendix 94, importable from here
+# the readers, writers and loaders of appendices 94, 95 and 96, importable from here
 from .formats import *
 from .formats import DatasetError
+from .surgical import *
+from .stereo_sets import *
 from .pairs import FolderStereo, VideoStereo, example_folder
 
 # %% auto #0

@@ -9,6 +9,8 @@ from importlib.resources import files
 from pathlib import Path
 import numpy as np
 import torch
+from .analysis import (PICK_WAYS, auroc, ms_text, p_text, mdd, multiseed_markdown,
+                             pick_markdown, pick_summary)   # appendix 97; also importable from here
 from .baselines import baseline
 from .config import Config, add_config_args, config_from_args, load_preset
 from .datasets import get_dataset
@@ -20,13 +22,13 @@ from .reconstruct import point_cloud, show_reconstruction, write_ply
 from .train import branch_seeds, from_denet, load_checkpoint, read_log, train
 
 # %% auto #0
-__all__ = ['VARIANTS', 'SINGLE', 'ALIAS', 'TABLES', 'DEMO_TABLE', 'KEYS', 'PICK_WAYS', 'AGG_KEYS', 'VARIANT_LABELS', 'TERMS',
-           'variants_for', 'train_stages', 'train_base', 'train_variant', 'predictor', 'unlabelled_stats', 'pick_rows',
-           'benchmark', 'score', 'run_experiments', 'table_markdown', 'results_markdown', 'pick_summary',
-           'pick_markdown', 'parse_seeds', 'run_seeds', 'mdd', 'aggregate_seeds', 'multiseed_markdown', 'auroc',
-           'unlabelled_truth', 'pseudo_label_quality', 'label_curve', 'label_curve_markdown', 'label_curve_figure',
-           'confidence_levels', 'levels_markdown', 'error_figure', 'confidence_figure', 'curves_figure', 'terms_figure',
-           'reconstruction_figure', 'write_report', 'committed', 'multiseed_note', 'demo', 'demo_parser', 'demo_main']
+__all__ = ['VARIANTS', 'SINGLE', 'ALIAS', 'TABLES', 'DEMO_TABLE', 'KEYS', 'AGG_KEYS', 'VARIANT_LABELS', 'TERMS', 'variants_for',
+           'train_stages', 'train_base', 'train_variant', 'predictor', 'unlabelled_stats', 'pick_rows', 'benchmark',
+           'score', 'run_experiments', 'table_markdown', 'results_markdown', 'parse_seeds', 'run_seeds',
+           'aggregate_seeds', 'unlabelled_truth', 'pseudo_label_quality', 'label_curve', 'label_curve_markdown',
+           'label_curve_figure', 'confidence_levels', 'levels_markdown', 'error_figure', 'confidence_figure',
+           'curves_figure', 'terms_figure', 'reconstruction_figure', 'write_report', 'committed', 'multiseed_note',
+           'demo', 'demo_parser', 'demo_main']
 
 # %% ../nbs/15_experiments.ipynb #ab17f56a
 VARIANTS = {
@@ -254,41 +256,6 @@ def _labels(res: dict) -> dict:
         for lab, m in t['rows']: out.setdefault(m, lab)
     return out
 
-# %% ../nbs/15_experiments.ipynb #211a2216
-PICK_WAYS = (('branch A alone', 'a'), ('branch B alone', 'b'),
-             ('confident pick (the paper)', 'pick'),
-             ('oracle pick (lower-error branch)', 'oracle'),
-             ("per-pixel fusion (analysis, not the paper's)", 'fusion'))
-
-def pick_summary(rows: list[dict], picks_unlabelled=None) -> dict:
-    "Pick counts, pick accuracy, and the mean MAE / > 3 px of each way of using two branches."
-    out = {'n': len(rows), 'picks_test': [sum(r['pick'] == k for r in rows) for k in (0, 1)],
-           'picks_unlabelled': picks_unlabelled,
-           'accuracy': float(np.mean([r['correct'] for r in rows]))}
-    for _, w in PICK_WAYS:
-        out[w] = {k: float(np.mean([r[f'{k}_{w}'] for r in rows])) for k in ('mae', 'out3')}
-    return out
-
-# %% ../nbs/15_experiments.ipynb #7adc53fa
-def _ab(c) -> str:
-    "'a / b' of a pair of counts (or n/a)."
-    return 'n/a' if not c else f'{c[0]} / {c[1]}'
-
-def pick_markdown(summaries: dict, labels: dict, note: str = '') -> str:
-    "Markdown table of `pick_summary` results {method: summary}, one block of rows per model."
-    head = ['Model', 'How the two branches are used', 'MAE (px)', '>3px (%)', 'picks A / B (test)',
-            'picks A / B (unlabelled)', 'pick accuracy']
-    lines = [f'**Using two branches at inference**{note}', '', '| ' + ' | '.join(head) + ' |',
-             '|' + '---|' * len(head)]
-    for m, s in summaries.items():
-        for i, (how, w) in enumerate(PICK_WAYS):
-            extra = [_ab(s['picks_test']), _ab(s['picks_unlabelled']),
-                     f"{100 * s['accuracy']:.0f} %"] if w == 'pick' else ['', '', '']
-            cells = [labels.get(m, m) if i == 0 else '', how, f"{s[w]['mae']:.3f}",
-                     f"{s[w]['out3']:.2f}"] + extra
-            lines.append('| ' + ' | '.join(cells) + ' |')
-    return '\n'.join(lines)
-
 # %% ../nbs/15_experiments.ipynb #1be080f9
 def parse_seeds(text, what: str = '--seeds') -> list[int]:
     "'0,1,2', '0-7' or a mix ('0-3,9') -> the sorted distinct integers; one clear error otherwise."
@@ -322,16 +289,6 @@ def run_seeds(cfg: Config, out, seeds, tables=('DEMO',), progress=True, reuse=Tr
     agg = aggregate_seeds(per)
     (out / 'multiseed.json').write_text(json.dumps(agg, indent=1, default=str))
     return agg
-
-# %% ../nbs/15_experiments.ipynb #87ebb809
-def mdd(diffs, power: float = 0.8, alpha: float = 0.05) -> float:
-    "Minimum detectable mean difference of a paired t-test on `diffs` (two-sided `alpha`, `power`)."
-    from scipy import stats
-    d = np.asarray(diffs, np.float64)
-    n = d.size
-    if n < 2: return math.nan
-    t = stats.t.ppf(1 - alpha / 2, n - 1) + stats.t.ppf(power, n - 1)
-    return float(t * d.std(ddof=1) / math.sqrt(n))
 
 # %% ../nbs/15_experiments.ipynb #cb6b75df
 AGG_KEYS = ('mae', 'out3', 'out3_holes', 'density')
@@ -399,64 +356,6 @@ def aggregate_seeds(per: dict, table: str = 'DEMO') -> dict:
         agg['tests'][label] = _seed_tests(agg, m)
     return json.loads(json.dumps(agg, default=str))          # seed keys as strings, as in the file
 
-# %% ../nbs/15_experiments.ipynb #345120a5
-def _ms(v, d=2) -> str:
-    "'mean ± std' of a summarize() entry."
-    return ('n/a' if not v or not math.isfinite(v['mean'])
-            else f"{v['mean']:.{d}f} ± {v['std']:.{d}f}")
-
-# %% ../nbs/15_experiments.ipynb #09cb4199
-def _p(t) -> str:
-    "A p-value (and the mean difference) of a paired_ttest result."
-    return '—' if not t else f"{t['p']:.3f} ({t['mean_diff']:+.3f})"
-
-# %% ../nbs/15_experiments.ipynb #669743b5
-def _multiseed_picks(agg: dict, labels: dict) -> list[str]:
-    "The pick lines of `multiseed_markdown`: pooled table, accuracy and model-level pick per seed."
-    seeds = agg['seeds']
-    picks = {m: e['pick_pooled'] for m, e in agg['methods'].items() if 'pick_pooled' in e}
-    if not picks: return []
-    acc = '; '.join(f"{labels[m]}: " + ', '.join(
-        f"{100 * agg['methods'][m]['pick'][str(s)]['accuracy']:.0f}" for s in seeds) for m in picks)
-    lvl = '; '.join(f"{labels[m]}: " + ', '.join(
-        f"s{s} {v['picked']}{'=' if v['agree'] else '≠'}{v['better']}"
-        for s, v in agg['methods'][m]['pick_model_level'].items()) for m in picks)
-    return ['', pick_markdown(picks, labels, f' (all {len(seeds)} seeds pooled)'), '',
-            f'Pick accuracy per seed (%): {acc}.', '',
-            'Branch the pick took on most test pairs vs the branch with the lower test MAE, per '
-            f'seed (= agree, ≠ disagree): {lvl}.']
-
-def multiseed_markdown(agg: dict) -> str:
-    "The multi-seed tables: per-seed MAE, mean ± std over seeds, both paired tests, MDD; the picks."
-    seeds, ref = agg['seeds'], agg['reference']
-    head = (['Method'] + [f'MAE s{s}' for s in seeds] +
-            ['MAE (px)', '>3px (%)', '>3px, holes as errors (%)', 'density (%)',
-             'p over seeds (Δ MAE)', 'p pooled (Δ MAE)', 'MDD (px)'])
-    lines = [f"**{agg['title']}, {len(seeds)} seeds** (seeds {seeds[0]}-{seeds[-1]}, "
-             f"{agg['n_test']} test pairs each; mean ± std over seeds; tests against the last row)",
-             '', '| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
-    for label, m in agg['rows']:
-        e, t = agg['methods'][m], agg['tests'].get(label)
-        o = e['over_seeds']
-        cells = [label] + [f"{e['per_seed'][str(s)]['mae']:.3f}" for s in seeds]
-        cells += [_ms(o['mae'], 3), _ms(o['out3']), _ms(o['out3_holes']), _ms(o['density'], 1)]
-        cells += ([_p(t['mae']['seeds']), _p(t['mae']['pooled']), f"{t['mae']['mdd']:.3f}"]
-                  if t else ['—'] * 3)
-        lines.append('| ' + ' | '.join(cells) + ' |')
-    labels = {m: lab for lab, m in agg['rows']}
-    lines += _multiseed_picks(agg, labels)
-    return '\n'.join(lines)
-
-# %% ../nbs/15_experiments.ipynb #5055364a
-def auroc(score, positive) -> float:
-    ("Area under the ROC curve of `score` for the bool labels `positive` "
-     "(Mann-Whitney, ties halved).")
-    from scipy.stats import rankdata
-    s, y = np.asarray(score, np.float64).ravel(), np.asarray(positive, bool).ravel()
-    n1, n0 = int(y.sum()), int((~y).sum())
-    if n1 == 0 or n0 == 0: return math.nan
-    return float((rankdata(s)[y].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
-
 # %% ../nbs/15_experiments.ipynb #575e8a84
 def unlabelled_truth(cfg: Config):
     ("The benchmark's unlabelled training pairs again, now with the ground truth that training "
@@ -517,8 +416,9 @@ def label_curve_markdown(curve: dict, methods=('none', 'both')) -> str:
         teach = ' / '.join(f"{np.mean([q[k] for q in tq]):.2f}"
                            for k in ('mae', 'out3', 'confident_wrong', 'auroc'))
         lines.append('| ' + ' | '.join([n, str(len(agg['seeds']))] +
-                     [_ms(agg['methods'][m]['over_seeds']['mae'], 3) for m in methods] +
-                     [_p(t['seeds']), _p(t['pooled']), f"{t['mdd']:.3f}", f'{wins} of {len(ps[0])}',
+                     [ms_text(agg['methods'][m]['over_seeds']['mae'], 3) for m in methods] +
+                     [p_text(t['seeds']), p_text(t['pooled']), f"{t['mdd']:.3f}",
+                      f'{wins} of {len(ps[0])}',
                       teach if tq else 'n/a']) + ' |')
     return '\n'.join(lines)
 

@@ -27,7 +27,7 @@ ALLOWED = {
     ('90_fast.ipynb', 'Eq. 4', 'Dv = Pm @ s'),
     ('90_fast.ipynb', 'Eqs. 3-4', 'in float32 under autocast'),
     # Eq. 12 is the loss that trains K to predict the 3 px event (the event itself is Eq. 11).
-    ('95_claim.ipynb', 'Eq. 12)', 'the event $K$ is trained to predict'),
+    ('98_claim.ipynb', 'Eq. 12)', 'the event $K$ is trained to predict'),
     # Lesson 15's summary of what it runs: Table II and the SCARED ablations V-VIII. Written here
     # with the right numbers: the wrong ones ('Tables II, VI-IX', 'Tables VI-IX') still fail.
     ('15_experiments.ipynb', 'Tables II, V-VIII)', "run the paper's comparisons"),

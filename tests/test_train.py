@@ -110,7 +110,8 @@ def test_nan_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
         calls['n'] += 1
         l, t = real(*a, **kw)
         return (l * float('nan'), {**t, 'self': float('nan')}) if calls['n'] >= 3 else (l, t)
-    monkeypatch.setattr(T, 'self_loss', poisoned)
+    import bsdual.steps as S                    # the steps (lesson 10) look self_loss up there
+    monkeypatch.setattr(S, 'self_loss', poisoned)
     cfg = load_preset('micro', checkpoint_every=2, semi_epochs=2)
     with pytest.raises(T.NonFiniteLossError) as e:
         T.train(cfg, tmp_path / 'run', progress=False)
@@ -160,7 +161,8 @@ def test_nan_gradient_stops_before_adam_and_debug_names_the_operator(tmp_path, m
         if calls['n'] < 3: return l, t
         D = hb[-1]['D']
         return l + (D - D.detach()).square().sum().sqrt(), t  # + 0 in value, NaN in gradient
-    monkeypatch.setattr(T, 'self_loss', poisoned)
+    import bsdual.steps as S                    # the steps (lesson 10) look self_loss up there
+    monkeypatch.setattr(S, 'self_loss', poisoned)
     with pytest.raises(T.NonFiniteLossError) as e:
         T.train(load_preset('micro', checkpoint_every=2, semi_epochs=2), tmp_path / 'run',
                 progress=False, debug_nonfinite=True)
