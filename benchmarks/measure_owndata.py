@@ -8,11 +8,13 @@
    features on rectified synthetic pairs and on the same pairs with the right view rotated.
 
     python benchmarks/measure_owndata.py --checkpoint runs/demo/dual/model.pt
-    python benchmarks/measure_owndata.py --checkpoint runs/demo/dual/model.pt --scales --n 3
+    python benchmarks/measure_owndata.py --checkpoint bsdual/models/tiny-demo.pt --scales --n 3 \
+        --out experiments/scale/auto.json
     python benchmarks/measure_owndata.py --rect
 """
 
-import argparse, time
+import argparse, json, platform, sys, time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -70,8 +72,8 @@ def saturation(ckpt: str, n: int, height: int, width: int):
         )
 
 
-def scales(ckpt: str, n: int):
-    "EPE of fixed scales and of 'auto' on 640x384 pairs whose disparities reach about 3 S."
+def scales(ckpt: str, n: int, out: str | None = None):
+    "EPE of fixed scales and of 'auto' on 640x384 pairs whose disparities reach about 3 S (-> OUT)."
     import warnings
 
     from bsdual.predict import Predictor
@@ -80,20 +82,39 @@ def scales(ckpt: str, n: int):
     S = P.cfg.max_disp
     ds = SyntheticStereo(n, 384, 640, 4 * S, seed=5)
     print(f'model {ckpt}: S = {S}; {n} synthetic pairs of 640x384 (disparities up to 3.2 S)')
+    res = {'model': Path(ckpt).name, 'S': S, 'size': '640x384', 'cpu': _cpu(),
+           'date': time.strftime('%Y-%m-%d'), 'command': 'python ' + ' '.join(sys.argv),
+           'pairs': []}
     for i in range(n):
         s = ds[i]
         v = s['valid']
-        row = []
+        row, pair = [], {'max_disp': round(float(s['disp'][v].max()), 1), 'scales': {}}
         for sc in (1.0, 0.5, 0.25, 'auto'):
             with warnings.catch_warnings():
                 warnings.simplefilter('ignore')
                 r = predict_scaled(P, s['left'], s['right'], sc)
             e = (r['disp'] - s['disp'])[v].abs().mean().item()
+            pair['scales'][str(sc)] = {'epe': round(e, 2), 'saturated': bool(r['saturated']),
+                                       'scale': round(float(r['scale']), 4)}
             row.append(
                 f"{sc}: EPE {e:.2f} px{' (saturated)' if r['saturated'] else ''}"
                 + (f" at {r['scale']:.3f}" if sc == 'auto' else '')
             )
         print(f'  pair {i} (max {float(s["disp"][v].max()):.0f} px): ' + '; '.join(row))
+        res['pairs'].append(pair)
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(res, indent=1) + '\n')
+        print(f'wrote {out}')
+
+
+def _cpu() -> str:
+    "The CPU's model name (Linux), else platform.processor()."
+    try:
+        return next(l.split(':', 1)[1].strip() for l in open('/proc/cpuinfo')
+                    if l.startswith('model name'))
+    except (OSError, StopIteration):
+        return platform.processor()
 
 
 def rect(n: int):
@@ -138,13 +159,14 @@ if __name__ == '__main__':
     ap.add_argument('--rect', action='store_true', help='the rectification-check measurement')
     ap.add_argument('--scales', action='store_true', help='with --checkpoint: EPE at 4 scales')
     ap.add_argument('--n', type=int, default=6, help='pairs per setting')
+    ap.add_argument('--out', help='with --scales: write the figures to this JSON file')
     ap.add_argument(
         '--size', default='96x160', help='HxW of the saturation pairs [96x160: the tiny preset]'
     )
     a = ap.parse_args()
     torch.set_num_threads(1)
     if a.checkpoint and a.scales:
-        scales(a.checkpoint, a.n)
+        scales(a.checkpoint, a.n, a.out)
     elif a.checkpoint:
         h, w = (int(x) for x in a.size.split('x'))
         saturation(a.checkpoint, a.n, h, w)

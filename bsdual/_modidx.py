@@ -806,6 +806,7 @@ d = { 'settings': {'branch': 'main', 'doc_baseurl': '/', 'doc_host': '', 'git_ur
                               'bsdual.scale._min_scale': ('scale.html#_min_scale', 'bsdual/scale.py'),
                               'bsdual.scale._refine_scale': ('scale.html#_refine_scale', 'bsdual/scale.py'),
                               'bsdual.scale.auto_start_scale': ('scale.html#auto_start_scale', 'bsdual/scale.py'),
+                              'bsdual.scale.ladder_step': ('scale.html#ladder_step', 'bsdual/scale.py'),
                               'bsdual.scale.predict_at_scale': ('scale.html#predict_at_scale', 'bsdual/scale.py'),
                               'bsdual.scale.predict_scaled': ('scale.html#predict_scaled', 'bsdual/scale.py'),
                               'bsdual.scale.resize_pair': ('scale.html#resize_pair', 'bsdual/scale.py'),

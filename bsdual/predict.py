@@ -445,15 +445,25 @@ def _predict(argv):
     pairs = folder_pairs(lp, rp) if lp.is_dir() else [(lp.stem, lp, rp)]
     from tqdm.auto import tqdm
     md = method.cfg.max_disp if isinstance(method, Predictor) else (a.max_disp or 192)
+    used = {}                                                   # scale -> pairs predicted at it
     for name, l_path, r_path in tqdm(pairs, desc='predict', unit='pair',
                                      disable=a.quiet or len(pairs) == 1):
         l, r = load_pair(l_path, r_path)
         if name == pairs[0][0] and isinstance(method, Predictor):   # once, before the first pair
-            print(f'bsdual predict: precision {method.precision}', file=sys.stderr)   # (lesson 91)
+            print(f'bsdual predict: model {method.name} (S = {md}), precision {method.precision}',
+                  file=sys.stderr)                                      # (lessons 23 and 91)
         res = _predict_one(method, l, r, a, str(l_path))
+        if 'scale' in res: used[res['scale']] = used.get(res['scale'], 0) + 1
+        if 'scale' in res and len(pairs) == 1:                          # (lesson 22)
+            print(f"bsdual predict: scale {res['scale']:.3g} ({res['scale_why']})",
+                  file=sys.stderr)
         files = save_prediction(a.out, name, res, image=l, calib=calib, max_disp=md,
                                 ply=not a.no_ply)
         if len(pairs) == 1: print('\n'.join(f'{k}: {v}' for k, v in files.items()))
+    if len(pairs) > 1 and used:
+        print('bsdual predict: scales ' + ', '.join(f'{k:.3g} ({n} pairs)' for k, n in
+                                                    sorted(used.items(), reverse=True)),
+              file=sys.stderr)
     print(f'wrote {len(pairs)} prediction(s) to {a.out}')
     return 0
 

@@ -4,19 +4,22 @@
 
 # %% ../nbs/22_scale.ipynb #de65edb0
 from __future__ import annotations
-import warnings
+import math, warnings
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 # %% auto #0
-__all__ = ['SATURATION_P99', 'AUTO_WIDTH_FRACTION', 'AUTO_TARGET_P99', 'MIN_SIDE', 'SaturationWarning', 'resize_pair',
-           'upsample_map', 'predict_at_scale', 'saturation', 'auto_start_scale', 'predict_scaled', 'saturation_message']
+__all__ = ['SATURATION_P99', 'AUTO_WIDTH_FRACTION', 'AUTO_TARGET_P99', 'AUTO_STEPS_PER_OCTAVE', 'AUTO_MARGIN', 'MIN_SIDE',
+           'SaturationWarning', 'resize_pair', 'upsample_map', 'predict_at_scale', 'saturation', 'ladder_step',
+           'auto_start_scale', 'predict_scaled', 'saturation_message']
 
 # %% ../nbs/22_scale.ipynb #f1980a21
 SATURATION_P99 = 0.75  # a prediction saturates when its 99th percentile exceeds this * S
 AUTO_WIDTH_FRACTION = 0.25  # 'auto' first assumes disparities up to this fraction of the width
 AUTO_TARGET_P99 = 0.6  # ... then rescales so that the 99th percentile lands at this * S
+AUTO_STEPS_PER_OCTAVE = 4  # ... on the ladder 2^(-k/4) of the scales it may use
+AUTO_MARGIN = 0.25  # ... moving only when the target is this far past half a step away
 MIN_SIDE = 32  # never predict on an image smaller than this (pixels)
 
 
@@ -71,9 +74,15 @@ def saturation(disp, max_disp: float) -> dict:
     return {'p99': p99, 'limit': lim, 'saturated': p99 > lim}
 
 # %% ../nbs/22_scale.ipynb #db607269
+def ladder_step(s: float) -> float:
+    "The largest scale 2^(-k/4), k = 0, 1, ..., at or below s (s in (0, 1])."
+    k = math.ceil(-AUTO_STEPS_PER_OCTAVE * math.log2(s) - 1e-6)      # 1e-6: rounding of 2^(-k/4)
+    return 2.0 ** (-k / AUTO_STEPS_PER_OCTAVE)
+
+
 def auto_start_scale(width: int, max_disp: int) -> float:
-    "The first scale of 'auto': S / (width / 4), at most 1."
-    return min(1.0, max_disp / (AUTO_WIDTH_FRACTION * width))
+    "The first scale of 'auto': the ladder's step at or below S / (width / 4), at most 1."
+    return ladder_step(min(1.0, max_disp / (AUTO_WIDTH_FRACTION * width)))
 
 
 def _min_scale(h: int, w: int) -> float:
@@ -92,35 +101,44 @@ def _fixed_scale(scale) -> float:
     return s
 
 # %% ../nbs/22_scale.ipynb #7aa465b7
-def _refine_scale(P, left, right, r: dict, s: float, smin: float) -> tuple[dict, float]:
-    "(prediction, scale) after one refinement of scale s towards p99 = 0.6 S."
+def _refine_scale(P, left, right, r: dict, s: float, smin: float) -> tuple[dict, float, str]:
+    "(prediction, scale, why) after one refinement of scale s towards p99 = 0.6 S."
     S = P.cfg.max_disp
     st = saturation(r['disp'] * s, S)
-    if not st['saturated'] and st['p99'] > 0:  # one refinement towards p99 = 0.6 S
-        s1 = float(np.clip(s * AUTO_TARGET_P99 * S / st['p99'], smin, 1.0))
-        if abs(s1 - s) > 0.05 * s:
-            r1 = predict_at_scale(P, left, right, s1)
-            if not saturation(r1['disp'] * s1, S)['saturated']:
-                return r1, s1
-    return r, s
+    if st['saturated'] or st['p99'] <= 0: return r, s, 'no refinement'
+    target = s * AUTO_TARGET_P99 * S / st['p99']               # puts p99 at 0.6 S
+    n = AUTO_STEPS_PER_OCTAVE * math.log2(target / s)          # ladder steps from s to it
+    if abs(n) < 0.5 + AUTO_MARGIN:
+        return r, s, f'99th percentile {st["p99"]:.1f} px, within a step of 0.6 S'
+    s1 = ladder_step(min(1.0, s * 2.0 ** (round(n) / AUTO_STEPS_PER_OCTAVE)))
+    s1 = max(smin, s1)
+    if s1 == s:                                   # the target is beyond an end of the ladder
+        return r, s, 'the largest scale' if s == 1 else 'the smallest scale (32 pixels)'
+    r1 = predict_at_scale(P, left, right, s1)
+    if saturation(r1['disp'] * s1, S)['saturated']: return r, s, f'{s1:.3g} saturates'
+    return r1, s1, f'moved {round(n):+d} steps: 99th percentile {st["p99"]:.1f} px at {s:.3g}'
+
 
 # %% ../nbs/22_scale.ipynb #73bf266d
-def _auto_scale(P, left, right, smin: float) -> tuple[dict, float]:
-    "(prediction, scale) that 'auto' settles on for a pair of tensors."
+def _auto_scale(P, left, right, smin: float) -> tuple[dict, float, str]:
+    "(prediction, scale, why) that 'auto' settles on for a pair of tensors."
     S = P.cfg.max_disp
     s = max(smin, auto_start_scale(left.shape[-1], S))
+    why = [f'start {s:.3g} (S / (W/4) on the ladder)']
     r = predict_at_scale(P, left, right, s)
     for _ in range(2):  # saturated: halve the scale
         st = saturation(r['disp'] * s, S)
         if not st['saturated'] or s <= smin:
             break
         s = max(smin, s / 2)
+        why.append(f'saturated: halved to {s:.3g}')
         r = predict_at_scale(P, left, right, s)
-    return _refine_scale(P, left, right, r, s, smin)
+    r, s, last = _refine_scale(P, left, right, r, s, smin)
+    return r, s, 'auto: ' + '; '.join(why + [last])
 
 # %% ../nbs/22_scale.ipynb #b94c4471
 def predict_scaled(P, left, right, scale='auto', warn: bool = True, source: str = 'pair') -> dict:
-    "Predict at `scale` (a float, or 'auto'); adds 'scale', 'p99' and 'saturated' to the result."
+    "Predict at `scale` (a float, or 'auto'); adds 'scale', 'scale_why', 'p99', 'saturated'."
     left, right = torch.as_tensor(left), torch.as_tensor(right)
     if left.shape != right.shape:
         raise ValueError(
@@ -131,11 +149,11 @@ def predict_scaled(P, left, right, scale='auto', warn: bool = True, source: str 
     S, smin = P.cfg.max_disp, _min_scale(h, w)
     if scale != 'auto':
         s = _fixed_scale(scale)
-        r = predict_at_scale(P, left, right, s)
+        r, why = predict_at_scale(P, left, right, s), 'given (--scale)'
     else:
-        r, s = _auto_scale(P, left, right, smin)
+        r, s, why = _auto_scale(P, left, right, smin)
     st = saturation(r['disp'] * s, S)
-    r.update(scale=s, p99=st['p99'] / s, saturated=st['saturated'])
+    r.update(scale=s, p99=st['p99'] / s, saturated=st['saturated'], scale_why=why)
     if warn and st['saturated']:
         warnings.warn(saturation_message(r, S, source), SaturationWarning)
     return r
