@@ -13,8 +13,17 @@ from .formats import (DatasetError, StereoDataset, decode_image, example_scene,
                             read_pfm, write_kitti_disp, write_pfm)
 
 # %% auto #0
-__all__ = ['KITTI2012', 'example_kitti2012', 'ETH3D', 'Middlebury', 'example_eth3d', 'example_middlebury', 'SceneFlow',
-           'example_sceneflow']
+__all__ = ['split_folder', 'KITTI2012', 'example_kitti2012', 'ETH3D', 'Middlebury', 'example_eth3d', 'example_middlebury',
+           'SceneFlow', 'example_sceneflow']
+
+# %% ../nbs/96_stereo_sets.ipynb #7a5d50bd
+def split_folder(root: Path, split: str, labelled: bool, subs: tuple, key: str, label: str):
+    "The folder of `split` ('train' -> subs[0], 'test' -> subs[1]): known, and no GT asked of test."
+    sub = dict(zip(('train', 'test'), subs)).get(split)
+    if sub is None: raise DatasetError(f"{key}: unknown split {split!r} (train, test)")
+    if labelled and split == 'test':
+        raise DatasetError(f'{root/sub}: {label} {sub} has no ground truth (use labelled=False)')
+    return existing_dir(root/sub, f'{label} {sub} folder')
 
 # %% ../nbs/96_stereo_sets.ipynb #40f4e4a6
 class KITTI2012(StereoDataset):
@@ -23,12 +32,8 @@ class KITTI2012(StereoDataset):
     def __init__(self, root, split: str = 'train', labelled: bool = True, ids=None,
                  color: bool = True, frames=None):
         root = existing_dir(root, 'KITTI 2012 root folder')
-        sub = {'train': 'training', 'test': 'testing'}.get(split)
-        if sub is None: raise DatasetError(f"kitti2012: unknown split {split!r} (train, test)")
-        if labelled and sub == 'testing':
-            raise DatasetError(f'{root/sub}: KITTI testing has no ground truth (use '
-                               'labelled=False)')
-        base = existing_dir(root/sub, f'KITTI {sub} folder')
+        base = split_folder(root, split, labelled, ('training', 'testing'), 'kitti2012', 'KITTI')
+        sub = base.name
         names = (('colored_0', 'colored_1') if color and (base/'colored_0').is_dir()
                  else ('image_0', 'image_1'))
         self.cams = ('P2', 'P3') if names[0] == 'colored_0' else ('P0', 'P1')
@@ -135,12 +140,9 @@ class ETH3D(StereoDataset):
      "valid_noc.")
     def __init__(self, root, split: str = 'train', labelled: bool = True, scenes=None):
         root = existing_dir(root, 'ETH3D root folder')
-        sub = {'train': 'two_view_training', 'test': 'two_view_test'}.get(split)
-        if sub is None: raise DatasetError(f"eth3d: unknown split {split!r} (train, test)")
-        if labelled and split == 'test':
-            raise DatasetError(f'{root/sub}: ETH3D two_view_test has no ground truth (use '
-                               'labelled=False)')
-        base = existing_dir(root/sub, f'ETH3D {sub} folder')
+        base = split_folder(root, split, labelled, ('two_view_training', 'two_view_test'), 'eth3d',
+                            'ETH3D')
+        sub = base.name
         items = []
         for sd in sorted(p for p in base.iterdir() if p.is_dir()):
             if scenes is not None and sd.name not in scenes: continue
