@@ -102,7 +102,7 @@ def _run_one(root: Path, name: str, execute: bool, budget: float):
     return False, time.time() - t0, _FAILED.get(rc, f'processing failed (exit {rc}):\n') + tail
 
 
-def execute_all(cfg, jobs=2, budget=180.0, force=False, execute=True):
+def execute_all(cfg, jobs=2, budget=300.0, force=False, execute=True):
     "Stage, execute (cached) and process every notebook. -> {nb: {ok, seconds, cached, message}}"
     root, nbs, ex = Path(cfg.config_path), Path(cfg.nbs_path), Path(cfg.config_path) / EXEC
     notebooks = _notebooks(cfg)
@@ -393,8 +393,8 @@ def main(argv=None):
     ap.add_argument('--root', type=Path, default=REPO, help='project root (pyproject.toml) [repo]')
     ap.add_argument('--out', type=Path, default=None, help="output folder [doc_path: _docs]")
     ap.add_argument('--jobs', type=int, default=int(env('BSDUAL_DOCS_JOBS', 2)), help='at once [2]')
-    ap.add_argument('--budget', type=float, default=float(env('BSDUAL_DOCS_BUDGET', 180)),
-                    help='seconds allowed per notebook (execution + processing) [180]')
+    ap.add_argument('--budget', type=float, default=float(env('BSDUAL_DOCS_BUDGET', 300)),
+                    help='seconds allowed per notebook (execution + processing) [300]')
     ap.add_argument('--no-exec', action='store_true', help="use the outputs saved in the notebooks")
     ap.add_argument('--force', action='store_true', help='re-execute every notebook (no cache)')
     ap.add_argument('--keep-going', action='store_true', help='exit 0 even when a notebook failed')
