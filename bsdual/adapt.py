@@ -19,7 +19,7 @@ from .train import NonFiniteLossError, TrainSetupError, train
 
 # %% auto #0
 __all__ = ['SIGNALS', 'right_disparity', 'lr_consistency', 'photometric_error', 'label_free_signals', 'report_table',
-           'guess_kind', 'adapt', 'adapt_parser', 'adapt_main']
+           'guess_kind', 'proxy_keys', 'adapt', 'adapt_parser', 'adapt_main']
 
 # %% ../nbs/24_adapt.ipynb #d36f983d
 def right_disparity(P, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
@@ -198,6 +198,16 @@ def _write_adapt_report(out: Path, rep: dict, init: Path, unlabelled, epochs) ->
         + '\n'
     )
 
+# %% ../nbs/24_adapt.ipynb #a0534918
+def proxy_keys(proxy: str = 'none', proxy_only: bool = False) -> dict:
+    "The config keys of `--proxy` and `--proxy-only` (the proxy labels alone: APS and ACS off)."
+    if proxy not in ('none', 'sgm'):
+        raise ConfigError(f"--proxy {proxy!r}: choose none or sgm")
+    if proxy_only and proxy == 'none':
+        raise ConfigError('--proxy-only: needs --proxy sgm (without proxy labels and without '
+                          'APS/ACS the unlabelled pairs would teach nothing)')
+    return {'proxy': proxy} | ({'aps': False, 'acs': False} if proxy_only else {})
+
 # %% ../nbs/24_adapt.ipynb #54c7fa85
 def adapt(
     out, unlabelled, checkpoint=None, model: str | None = None, registry=None,
@@ -205,13 +215,15 @@ def adapt(
     epochs: int = 1, holdout: int = 5, layout: str = 'auto', right=None, stride: int = 1,
     scale: float = 1.0, calib=None, overrides: dict | None = None, device=None,
     resume: bool = False, progress: bool = True, limit: int | None = None,
+    proxy: str = 'none', proxy_only: bool = False,
 ) -> dict:
     "Semi-supervised adaptation of a dual model to unlabelled pairs/video; a before/after report."
     out = Path(out)
     kind = _adapt_kind(unlabelled, unlabelled_data)
     _check_adapt_out(out, resume)
     init, ck_cfg = _adapt_init(checkpoint, model, registry)
-    cfg = ck_cfg.replace(semi_epochs=int(epochs), val_every=int(epochs), **(overrides or {}))
+    cfg = ck_cfg.replace(semi_epochs=int(epochs), val_every=int(epochs),
+                         **proxy_keys(proxy, proxy_only), **(overrides or {}))
     kw = _adapt_kw(kind, holdout, scale, calib, layout, stride, right)
     held, held_gt = _heldout(kind, unlabelled, holdout, kw)
     dev = device or ('cuda' if torch.cuda.is_available() else 'cpu')
@@ -226,7 +238,7 @@ def adapt(
     rep = _adapt_report(
         init, res, unlabelled, kind, kw, labelled_data, labelled_root, epochs, held, before, after,
         t0,
-    )
+    ) | {'proxy': cfg.proxy, 'aps_acs': bool(cfg.aps or cfg.acs)}
     _write_adapt_report(out, rep, init, unlabelled, epochs)
     return rep
 
@@ -286,7 +298,7 @@ def _adapt_data_args(p: argparse.ArgumentParser) -> None:
 
 # %% ../nbs/24_adapt.ipynb #0f6214d0
 def _adapt_run_args(p: argparse.ArgumentParser) -> None:
-    "The options of `bsdual adapt` on the run: overrides, report size, device, precision, resume."
+    "The options of `bsdual adapt` on the run: overrides, report, device, precision, proxy, resume."
     p.add_argument(
         '--set',
         action='append',
@@ -302,6 +314,14 @@ def _adapt_run_args(p: argparse.ArgumentParser) -> None:
         '--precision', default=None, choices=PRECISIONS,
         help="auto | fp32 | bf16 | fp16 (lesson 91) [default: the model's preset key]",
     )
+    p.add_argument(
+        '--proxy', default='none', choices=('none', 'sgm'),
+        help="proxy labels on the unlabelled pairs: sgm = SGM's pixels that pass its uniqueness "
+        'and left-right checks, beside APS + ACS [none]',
+    )
+    p.add_argument(
+        '--proxy-only', action='store_true', help='the proxy labels alone: APS and ACS off'
+    )
     p.add_argument('--resume', action='store_true')
     p.add_argument('--no-progress', action='store_true')
 
@@ -311,7 +331,8 @@ def adapt_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog='bsdual adapt',
         description='Label-free adaptation: the semi-supervised stage '
-        '(APS + ACS) on your unlabelled pairs or video, from a trained dual model, with a '
+        '(APS + ACS, and/or SGM proxy labels) on your unlabelled pairs or video, from a trained '
+        'dual model, with a '
         'before/after report on held-out pairs (OUT/adapt_report.md).',
     )
     _adapt_source_args(p)
@@ -357,6 +378,8 @@ def _adapt(argv) -> int:
         a.resume,
         not a.no_progress,
         a.limit,
+        proxy=a.proxy,
+        proxy_only=a.proxy_only,
     )
     print(report_table(rep['before'], rep['after']))
     print(f"wrote {rep['model']} and {Path(a.out) / 'adapt_report.md'}")

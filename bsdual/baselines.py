@@ -6,9 +6,11 @@
 from __future__ import annotations
 import cv2
 import numpy as np
+import torch
 
 # %% auto #0
-__all__ = ['BASELINES', 'to_uint8', 'to_grey', 'sgm', 'stereo_ucl', 'baseline']
+__all__ = ['BASELINES', 'to_uint8', 'to_grey', 'sgm', 'stereo_ucl', 'sgbm', 'baseline', 'lr_check', 'sgm_right', 'proxy_maps',
+           'sgm_proxy', 'ProxyLabels']
 
 # %% ../nbs/12_baselines.ipynb #0d52c873
 def to_uint8(img, bgr: bool = False) -> np.ndarray:
@@ -41,14 +43,14 @@ def _pair(left, right, bgr=False):
 
 # %% ../nbs/12_baselines.ipynb #b3a3baba
 def sgm(left, right, max_disp: int = 192, P1: int = 7, P2: int = 100, block_size: int = 1,
-        bgr: bool = False) -> np.ndarray:
+        bgr: bool = False, uniqueness: int = 0) -> np.ndarray:
     "SGM (8 paths, P1=7, P2=100, pixel-wise cost, grey): float32 disparity [H,W], NaN holes."
     l, r = _pair(left, right, bgr)
     l = l if l.ndim == 2 else cv2.cvtColor(l, cv2.COLOR_RGB2GRAY)
     r = r if r.ndim == 2 else cv2.cvtColor(r, cv2.COLOR_RGB2GRAY)
     nd = max(16, -(-int(max_disp) // 16) * 16)
     m = cv2.StereoSGBM_create(minDisparity=0, numDisparities=nd, blockSize=block_size, P1=P1,
-                              P2=P2, mode=cv2.STEREO_SGBM_MODE_HH)
+                              P2=P2, uniquenessRatio=int(uniqueness), mode=cv2.STEREO_SGBM_MODE_HH)
     raw = m.compute(l, r)                                           # int16 [H, W], disparity * 16
     d = raw.astype(np.float32) / 16.0
     d[raw < 0] = np.nan                                             # (minDisparity - 1) * 16 = -16
@@ -77,12 +79,86 @@ def stereo_ucl(left, right, bgr: bool = False) -> np.ndarray:
         d[y[ok], x[ok]] = pts[ok, 0] - pts[ok, 2]
     return d
 
+# %% ../nbs/12_baselines.ipynb #616eff43
+def sgbm(left, right, max_disp: int = 192, block_size: int = 5, bgr: bool = False) -> np.ndarray:
+    "OpenCV SGBM with its post-filters (uniqueness, speckle, left-right): float32 [H,W], NaN holes."
+    l, r = _pair(left, right, bgr)
+    nd, cn = max(16, -(-int(max_disp) // 16) * 16), (1 if l.ndim == 2 else 3)
+    m = cv2.StereoSGBM_create(minDisparity=0, numDisparities=nd, blockSize=block_size,
+                              P1=8 * cn * block_size ** 2, P2=32 * cn * block_size ** 2,
+                              disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=100,
+                              speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    raw = m.compute(l, r)                                           # int16 [H, W], disparity * 16
+    d = raw.astype(np.float32) / 16.0
+    d[raw < 0] = np.nan
+    return d
+
 # %% ../nbs/12_baselines.ipynb #6356112f
-BASELINES = ('sgm', 'stereo-ucl')
+BASELINES = ('sgm', 'sgbm', 'stereo-ucl')
 
 def baseline(name: str, max_disp: int = 192, bgr: bool = False):
-    ("The baseline `name` ('sgm' or 'stereo-ucl') as a function (left, right) -> float32 [H,W] "
-     "with NaN holes.")
+    ("The baseline `name` ('sgm', 'sgbm' or 'stereo-ucl') as a function (left, right) -> float32 "
+     "[H,W] with NaN holes.")
     if name == 'sgm': return lambda l, r: sgm(l, r, max_disp=max_disp, bgr=bgr)
+    if name == 'sgbm': return lambda l, r: sgbm(l, r, max_disp=max_disp, bgr=bgr)
     if name in ('stereo-ucl', 'stereo_ucl', 'ucl'): return lambda l, r: stereo_ucl(l, r, bgr=bgr)
     raise ValueError(f'unknown baseline {name!r} (choose from {", ".join(BASELINES)})')
+
+# %% ../nbs/12_baselines.ipynb #8f8aafbe
+def lr_check(D_L: np.ndarray, D_R: np.ndarray, tol: float = 1.0) -> np.ndarray:
+    "True where |D_L(x) - D_R(x - D_L(x))| <= tol (nearest pixel); False at holes and outside."
+    H, W = D_L.shape
+    ok = np.isfinite(D_L)
+    x_r = np.rint(np.arange(W)[None, :] - np.where(ok, D_L, 0)).astype(np.int64)   # [H, W]
+    ok &= (x_r >= 0) & (x_r < W)
+    rows = np.broadcast_to(np.arange(H)[:, None], (H, W))
+    D_R_at = np.full((H, W), np.nan, np.float32)                   # D_R where each pixel lands
+    D_R_at[ok] = D_R[rows[ok], x_r[ok]]
+    return ok & (np.abs(np.where(ok, D_L - D_R_at, np.inf)) <= tol)
+
+# %% ../nbs/12_baselines.ipynb #6eb2a7bc
+def sgm_right(left, right, max_disp: int = 192, uniqueness: int = 0,
+              bgr: bool = False) -> np.ndarray:
+    "The right view's SGM disparity [H,W]: SGM on the mirrored, swapped pair, mirrored back."
+    l, r = _pair(left, right, bgr)
+    D_R = sgm(np.ascontiguousarray(r[:, ::-1]), np.ascontiguousarray(l[:, ::-1]), max_disp,
+              uniqueness=uniqueness)
+    return np.ascontiguousarray(D_R[:, ::-1])
+
+# %% ../nbs/12_baselines.ipynb #a58674a8
+def proxy_maps(left, right, max_disp: int = 192, lr_tol: float = 1.0, uniqueness: int = 15,
+               bgr: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    "SGM's checked disparities of both views: (left, right) float32 [H,W], NaN where no label."
+    if not lr_tol > 0: raise ValueError(f'sgm_proxy: lr_tol {lr_tol}: must be > 0 (pixels)')
+    if not 0 <= uniqueness < 100:
+        raise ValueError(f'sgm_proxy: uniqueness {uniqueness}: must be in [0, 100) (per cent)')
+    D_L = sgm(left, right, max_disp, uniqueness=uniqueness, bgr=bgr)
+    D_R = sgm_right(left, right, max_disp, uniqueness, bgr)
+    keep_L = lr_check(D_L, D_R, lr_tol)
+    keep_R = lr_check(D_R[:, ::-1], D_L[:, ::-1], lr_tol)[:, ::-1]  # the mirrored pair's check
+    return (np.where(keep_L, D_L, np.nan).astype(np.float32),
+            np.where(keep_R, D_R, np.nan).astype(np.float32))
+
+def sgm_proxy(left, right, max_disp: int = 192, lr_tol: float = 1.0, uniqueness: int = 15,
+              bgr: bool = False) -> np.ndarray:
+    "SGM's disparities that pass its uniqueness and the left-right check: float32 [H,W], NaN else."
+    return proxy_maps(left, right, max_disp, lr_tol, uniqueness, bgr)[0]
+
+# %% ../nbs/12_baselines.ipynb #f8e31d13
+class ProxyLabels(torch.utils.data.Dataset):
+    "`base` whose samples also carry SGM's checked disparities, 'proxy' and 'proxy_right' [H,W]."
+    def __init__(self, base, max_disp: int, lr_tol: float = 1.0, uniqueness: int = 15,
+                 cache: int = 512):
+        self.base, self.cache, self.memo = base, int(cache), {}
+        self.kw = dict(max_disp=int(max_disp), lr_tol=float(lr_tol), uniqueness=int(uniqueness))
+
+    def __len__(self): return len(self.base)
+
+    def __getitem__(self, i: int) -> dict:
+        "Sample i of `base` with its two proxy maps (NaN: no label)."
+        s = dict(self.base[i])
+        maps = self.memo.get(i)
+        if maps is None:
+            maps = tuple(torch.from_numpy(m) for m in proxy_maps(s['left'], s['right'], **self.kw))
+            if len(self.memo) < self.cache: self.memo[i] = maps
+        return s | {'proxy': maps[0], 'proxy_right': maps[1]}

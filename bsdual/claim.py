@@ -20,12 +20,13 @@ from .engine import make_data
 from .experiments import (benchmark, parse_seeds, pseudo_label_quality, train_base,
                                 train_stages)
 from .metrics import disparity_metrics
+from .models import code_commit
 from .predict import Predictor, load_checkpoint
 from .train import build_model, supervised_loss, unsupervised_loss
 
 # %% auto #0
-__all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'LATER_KEYS', 'N_BINS', 'ROUND2_SEEDS', 'study_config', 'reliability',
-           'score_model', 'teacher_quality', 'gradient_norms', 'diagnose_seed', 'code_commit', 'command_line',
+__all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'PROXY_KEYS', 'LATER_KEYS', 'N_BINS', 'ROUND2_SEEDS', 'study_config',
+           'reliability', 'score_model', 'teacher_quality', 'gradient_norms', 'diagnose_seed', 'command_line',
            'point_dir', 'run_seed', 'collect', 'collect_round2', 'write_results', 'load_results', 'report_markdown',
            'claim_parser', 'claim_main']
 
@@ -43,7 +44,9 @@ ARMS = {
 }
 REGIMES = {'in_domain': dict(), 'shift': dict(synth_label_domain='shapes')}
 PRESET, PRECISION = 'tiny', 'fp32'          # float32: the same numbers on every CPU class
-LATER_KEYS = {'pseudo_threshold': 0.0}     # keys added after round 1, at the value it ran with
+PROXY_KEYS = {'proxy': 'none', 'proxy_weight': 1.0, 'proxy_lr_tol': 1.0,   # added during round
+              'proxy_uniqueness': 15}         # 2 (lesson 24): no claim run uses proxy labels
+LATER_KEYS = {'pseudo_threshold': 0.0, **PROXY_KEYS}   # added after round 1, at its value
 
 # %% ../nbs/98_claim.ipynb #7c2a765a
 def study_config(regime: str, seed: int, **over) -> Config:
@@ -132,18 +135,6 @@ def diagnose_seed(out, regime: str, seed: int) -> dict:
     f = Path(out) / regime / f'seed-{seed}' / 'diagnostics.json'
     f.write_text(json.dumps(res, indent=1))
     return res
-
-# %% ../nbs/98_claim.ipynb #2d0917a6
-def code_commit() -> str:
-    "The git commit of the bsdual checkout (with '+dirty' for uncommitted changes), or 'unknown'."
-    root = Path(__file__).resolve().parents[1]
-    try:
-        h = subprocess.run(['git', 'rev-parse', 'HEAD'], cwd=root, capture_output=True, text=True,
-                           timeout=10).stdout.strip()
-        dirty = subprocess.run(['git', 'status', '--porcelain', '--', 'bsdual', 'settings.ini'],
-                               cwd=root, capture_output=True, text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError): return 'unknown'
-    return (h + ('+dirty' if dirty else '')) if h else 'unknown'
 
 # %% ../nbs/98_claim.ipynb #37b3ff45
 def command_line(argv) -> str:

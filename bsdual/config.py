@@ -109,6 +109,13 @@ class _Supervision(_Network):
     pseudo_threshold: float = _f(0.0, "Omega: a pseudo-label counts only where its teacher's K >= "
                                  "Omega (0: off, as in the paper's text; 0.8: its source's mask "
                                  "M_a)")
+    # label-free adaptation to your data (bsdual adapt, lesson 24): not in the paper
+    proxy: str = _f('none', "proxy labels on the unlabelled pairs in the semi stage: 'none' or "
+                    "'sgm' (SGM's pixels that pass a uniqueness and a left-right check, lesson "
+                    "12; Tonioni et al., ICCV 2017)")
+    proxy_weight: float = _f(1.0, 'weight of L_proxy (L_value on the proxy labels) beside L_self')
+    proxy_lr_tol: float = _f(1.0, 'left-right check: |D_L(x) - D_R(x - D_L(x))| <= this (px)')
+    proxy_uniqueness: int = _f(15, "SGM's uniqueness ratio, in per cent, for the proxy labels")
 
 # %% ../nbs/00_config.ipynb #e6341274
 @dataclass(frozen=True)
@@ -290,7 +297,7 @@ def _check_network(c: Config, source: str):
 
 # %% ../nbs/00_config.ipynb #dd9ea97c
 def _check_training(c: Config, source: str):
-    "Check the learning rate, the Confnet choices and the teacher keys."
+    "Check the learning rate, the Confnet choices, the teacher and the proxy keys."
     _check(c.lr > 0, 'lr', 'must be > 0', source)
     _check(c.confnet_input in ('nll', 'cost'), 'confnet_input',
            f"{c.confnet_input!r}: choose nll or cost", source)
@@ -300,6 +307,11 @@ def _check_training(c: Config, source: str):
     _check(0.0 <= c.ema_decay < 1.0, 'ema_decay', f'{c.ema_decay}: must be in [0, 1)', source)
     _check(0.0 <= c.pseudo_threshold < 1.0, 'pseudo_threshold',
            f'{c.pseudo_threshold}: must be in [0, 1)', source)
+    _check(c.proxy in ('none', 'sgm'), 'proxy', f"{c.proxy!r}: choose none or sgm", source)
+    _check(c.proxy_weight >= 0, 'proxy_weight', f'{c.proxy_weight}: must be >= 0', source)
+    _check(c.proxy_lr_tol > 0, 'proxy_lr_tol', f'{c.proxy_lr_tol}: must be > 0 (px)', source)
+    _check(0 <= c.proxy_uniqueness < 100, 'proxy_uniqueness',
+           f'{c.proxy_uniqueness}: must be in [0, 100) (per cent)', source)
 
 # %% ../nbs/00_config.ipynb #9d8b54d4
 def _check_options(c: Config, source: str):

@@ -257,7 +257,7 @@ def sanitize_disp(disp: torch.Tensor, valid: torch.Tensor | None = None,
 # %% ../nbs/01_data.ipynb #6b9df916
 _PAIRS = (('left', 'right'), ('disp', 'disp_right'), ('valid', 'valid_right'),
           ('valid_noc', 'valid_noc_right'), ('specular', 'specular_right'),
-          ('reflective', 'reflective_right'))
+          ('reflective', 'reflective_right'), ('proxy', 'proxy_right'))   # proxy: lesson 12
 _RIGHT = {b for _, b in _PAIRS}
 
 def _is_map(k, v) -> bool:

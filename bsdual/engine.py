@@ -11,6 +11,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
+from .baselines import ProxyLabels
 from .config import Config, convert_foreign
 from .data import collate
 from .datasets import get_dataset
@@ -136,6 +137,9 @@ def make_data(cfg: Config, stages=('pretrain', 'warmup', 'semi'), **where) -> Ru
     r = RunData()
     for field, (name, root, split, labelled, what, kw) in data_plan(stages, **where).items():
         setattr(r, field, _open(name, root, split, labelled, cfg, what, **kw))
+    if r.unlabelled is not None and cfg.proxy == 'sgm':   # SGM's labels on whole pairs (lesson 12)
+        r.unlabelled = ProxyLabels(r.unlabelled, cfg.max_disp, cfg.proxy_lr_tol,
+                                   cfg.proxy_uniqueness)
     return r
 
 # %% ../nbs/92_engineering.ipynb #921abf3f

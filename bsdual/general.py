@@ -11,7 +11,8 @@ import cv2
 import torch
 from torch.utils.data import Dataset
 from .adapt import adapt, label_free_signals
-from .baselines import baseline
+from .analysis import bootstrap_ci, holm, sign_flip_test
+from .baselines import baseline, sgbm, sgm, sgm_proxy
 from .config import load_preset, run_cli
 from .data import (FlyingShapes, HELD_OUT_TEXTURES, Interleave, NaturalShapes,
                          SyntheticStereo, TRAIN_TEXTURES, general_dataset, natural_texture,
@@ -20,8 +21,8 @@ from .datasets import get_dataset, synthetic_dataset
 from .dual import predict_pair
 from .experiments import auroc, parse_seeds
 from .metrics import summarize
-from .models import (MODELS_ENV, default_model, format_card, list_models, model_card,
-                           model_path, models_dir, register_model)
+from .models import (MODELS_ENV, code_commit, default_model, describe_hardware, format_card,
+                           list_models, model_card, model_path, models_dir, register_model)
 from .pairs import write_disp
 from .predict import Predictor, evaluate, load_checkpoint
 from .rectify import to_u8
@@ -29,11 +30,12 @@ from .scale import predict_scaled
 from .train import train_main
 
 # %% auto #0
-__all__ = ['OTHER_CAMERA', 'STUDY_KEYS', 'GENERAL_COMMAND', 'GENERAL_DESCRIPTION', 'OtherEndoscope', 'motorcycle_pair',
-           'unseen_sets', 'at_scale', 'score', 'score_markdown', 'write_pairs', 'adaptation_study',
-           'adaptation_control', 'teachers', 'summarize_study', 'control_summary', 'control_markdown', 'study_markdown',
-           'build_general', 'compare_models', 'load_general_cfg', 'general_parser', 'general_main', 'card_metrics',
-           'models_parser', 'models_main']
+__all__ = ['OTHER_CAMERA', 'STUDY_KEYS', 'GENERAL_COMMAND', 'GENERAL_DESCRIPTION', 'PROXY_ARMS', 'PROXY_METRICS',
+           'OtherEndoscope', 'motorcycle_pair', 'unseen_sets', 'at_scale', 'score', 'score_markdown', 'eval_summary',
+           'write_pairs', 'adaptation_study', 'adaptation_control', 'teachers', 'summarize_study', 'control_summary',
+           'control_markdown', 'study_markdown', 'build_general', 'compare_models', 'load_general_cfg',
+           'general_parser', 'general_main', 'card_metrics', 'models_parser', 'models_main', 'held_scores',
+           'fp32_method', 'proxy_study', 'collect_proxy', 'proxy_summary', 'proxy_markdown']
 
 # %% ../nbs/19_general.ipynb #e54bfc5d
 OTHER_CAMERA = dict(cast=(1.12, 0.92, 0.78), gamma=0.8, vignette=0.45, blur=0.9, noise=0.03,
@@ -126,6 +128,18 @@ def score_markdown(table: dict) -> str:
         rows.append(f'| {m} | ' + ' | '.join(cell(r[k]) for k in sets) + ' |')
     return '\n'.join(rows)
 
+# %% ../nbs/19_general.ipynb #dcfab6a7
+def eval_summary(table: dict) -> str:
+    "What to expect from the bundled model, in one sentence from `compare_models`'s table."
+    g = next(v for k, v in table.items() if k.startswith('general') and k.endswith('scale 1'))
+    s = next(v for k, v in table.items() if k.startswith('SGM'))
+    mb, f = 'Middlebury Motorcycle', lambda x, d=1: f'{x:.{d}f}'
+    return (f"The bundled model is good near its training domain "
+            f"({f(g['endoscopic test']['epe'], 2)} px EPE on unseen synthetic endoscopic scenes) "
+            f"and weak off it: on the real {mb} pair it errs by "
+            f"{f(g[mb]['epe'])} px where OpenCV's SGM errs by {f(s[mb]['epe'])} px, and a camera "
+            f"that vignettes breaks it ({f(g['another endoscope']['epe'])} px).")
+
 # %% ../nbs/19_general.ipynb #1898e7b7
 def write_pairs(ds, root, n: int | None = None) -> Path:
     "A labelled dataset as a folder dataset: left/, right/ (PNG), disp/ (.npy, NaN where unknown)."
@@ -155,9 +169,9 @@ def _folder_once(root: Path, ds) -> Path:
     return root
 
 # %% ../nbs/19_general.ipynb #4366f859
-def _adapt_seed(run: Path, unlabelled: Path, init: Path, seed: int, **kw) -> dict:
+def _adapt_seed(run: Path, unlabelled: Path, init: Path, seed: int, over=None, **kw) -> dict:
     "One `bsdual adapt` run at `seed` (resumed if it was interrupted); its report."
-    return adapt(run, unlabelled, checkpoint=init, overrides={'seed': int(seed)},
+    return adapt(run, unlabelled, checkpoint=init, overrides={'seed': int(seed), **(over or {})},
                  resume=(run / 'log.jsonl').exists(), **kw)
 
 # %% ../nbs/19_general.ipynb #f64c4898
@@ -338,7 +352,7 @@ def load_general_cfg():
 
 # %% ../nbs/19_general.ipynb #aa6169dd
 def general_parser():
-    "`bsdual general build | evaluate | study`."
+    "`bsdual general build | evaluate | study | proxy`."
     import argparse
     p = argparse.ArgumentParser(prog='bsdual general', description='The bundled generalisation '
                                 'model: train and register it, compare it on unseen domains, '
@@ -356,16 +370,33 @@ def general_parser():
     s = sub.add_parser('study', help='adaptation to another endoscope, over seeds')
     s.add_argument('--out', default='experiments/adapt')
     s.add_argument('--seeds', default='0-4', help="e.g. '0-4' or '0,3' [0-4]")
-    s.add_argument('--model', default=None, help='registered model to start from [the default]')
-    s.add_argument('--epochs', type=int, default=2)
-    s.add_argument('--pairs', type=int, default=80, help='pairs of the target folder [80]')
     s.add_argument('--control', action='store_true',
                    help='also adapt on clean-camera pairs and score on the target (OUT/control.md)')
-    for q in (b, e, s):
+    x = sub.add_parser('proxy', help="adaptation with SGM's proxy labels vs APS + ACS, over seeds")
+    x.add_argument('--out', default='runs/proxy', help='run folder (models, logs) [runs/proxy]')
+    x.add_argument('--dest', default='experiments/proxy', help='scores.json and study.md go here')
+    x.add_argument('--seeds', default='0-7', help="e.g. '0-7' or '0,3' [0-7]")
+    x.add_argument('--arms', default=','.join(PROXY_ARMS), help=f"of {', '.join(PROXY_ARMS)}")
+    for q in (s, x):
+        q.add_argument('--model', default=None, help='registered model to start from [the default]')
+        q.add_argument('--epochs', type=int, default=2)
+        q.add_argument('--pairs', type=int, default=80, help='pairs of the target folder [80]')
+    for q in (b, e, s, x):
         q.add_argument('--device', default=None)
-    for q in (b, s):
+    for q in (b, s, x):
         q.add_argument('--no-progress', action='store_true')
     return p
+
+# %% ../nbs/19_general.ipynb #16c065ca
+def _proxy_cmd(a) -> None:
+    "`bsdual general proxy`: the proxy study (lesson 19), scores to --dest, its table printed."
+    arms = [x.strip() for x in a.arms.split(',') if x.strip()]
+    bad = [x for x in arms if x not in PROXY_ARMS]
+    if bad or not arms: raise ValueError(f"--arms {a.arms!r}: choose from {', '.join(PROXY_ARMS)}")
+    if a.epochs < 1 or a.pairs < 10: raise ValueError('--epochs must be >= 1 and --pairs >= 10')
+    proxy_study(a.out, parse_seeds(a.seeds), arms, a.model, n_pairs=a.pairs, epochs=a.epochs,
+                device=a.device, progress=not a.no_progress)
+    print(proxy_markdown(proxy_summary(collect_proxy(a.out, a.dest))))
 
 # %% ../nbs/19_general.ipynb #9f1669bf
 def _general(argv) -> int:
@@ -378,6 +409,8 @@ def _general(argv) -> int:
     elif a.cmd == 'evaluate':
         if a.n < 1: raise ValueError(f'--n {a.n}: must be >= 1')
         print(score_markdown(compare_models(a.out, a.n, device=a.device)))
+    elif a.cmd == 'proxy':
+        _proxy_cmd(a)
     else:
         if a.epochs < 1 or a.pairs < 10: raise ValueError('--epochs must be >= 1 and --pairs >= 10')
         seeds = parse_seeds(a.seeds)
@@ -511,3 +544,134 @@ def _models(argv) -> int:
 def models_main(argv=None) -> int:
     "`bsdual models [list | show NAME | path NAME | add CKPT --name NAME]`."
     return run_cli(_models, argv, 'bsdual models')
+
+# %% ../nbs/19_general.ipynb #3674d1a5
+PROXY_ARMS = {'aps_acs': {}, 'proxy': dict(proxy='sgm', proxy_only=True),
+              'both': dict(proxy='sgm')}
+PROXY_METRICS = ('out3_holes', 'out1_holes', 'mae', 'density')
+
+def held_scores(method, ds) -> dict:
+    "Means over labelled pairs of PROXY_METRICS of a method (holes count as errors)."
+    s = summarize(evaluate(method, ds, progress=False))
+    return {k: float(s[k]['mean']) for k in PROXY_METRICS}
+
+# %% ../nbs/19_general.ipynb #0490ee0b
+def fp32_method(path, device=None):
+    "A method (left, right) -> disparity of a checkpoint, at scale 1 in float32."
+    return at_scale(Predictor.from_checkpoint(path, device=device, precision='fp32'), 1.0)
+
+def _write(path: Path, obj) -> None:
+    "JSON written aside, then renamed (never half a file)."
+    tmp = path.with_name(path.name + '.tmp')
+    tmp.write_text(json.dumps(obj, indent=1))
+    tmp.replace(path)
+
+# %% ../nbs/19_general.ipynb #71a062be
+def _fixed_scores(out: Path, init: Path, held, S: int, device) -> None:
+    "SGM, SGBM, the proxy labels and the model before adaptation on the held-out pairs."
+    if (out / 'fixed.json').exists(): return
+    _write(out / 'fixed.json', {
+        'SGM': held_scores(lambda l, r: sgm(l, r, S), held),
+        'SGBM, post-filters': held_scores(lambda l, r: sgbm(l, r, S), held),
+        'SGM proxy labels': held_scores(lambda l, r: sgm_proxy(l, r, S), held),
+        'before': held_scores(fp32_method(init, device), held)})
+
+def proxy_study(out, seeds=range(8), arms=tuple(PROXY_ARMS), model: str | None = None,
+                checkpoint=None, n_pairs: int = 80, holdout: int = 5, epochs: int = 2,
+                device=None, progress: bool = True) -> dict:
+    "SGM, its labels, the model before and each adaptation arm per seed, on held-out target pairs."
+    out = Path(out)
+    init, cfg = _start(model, checkpoint)
+    target = _folder_once(out / 'target', OtherEndoscope(n_pairs, cfg.synth_h, cfg.synth_w,
+                                                         cfg.max_disp, seed=7000))
+    held = get_dataset('folder', str(target), split='heldout', labelled=True, check=False,
+                       holdout=holdout)
+    _fixed_scores(out, init, held, cfg.max_disp, device)
+    for arm, s in ((a, s) for a in arms for s in seeds):
+        run = out / arm / f'seed-{s}'
+        if (run / 'score.json').exists(): continue
+        rep = _adapt_seed(run, target, init, s, epochs=epochs, holdout=holdout, device=device,
+                          progress=progress, over={'precision': 'fp32'}, limit=4,
+                          **PROXY_ARMS[arm])      # limit: adapt's own label-free report
+        _write(run / 'score.json', {
+            'arm': arm, 'seed': int(s), **held_scores(fp32_method(rep['model'], device), held),
+            'wall_time_s': rep['wall_time_s'], 'global_step': rep['global_step'],
+            'commit': code_commit(), 'hardware': describe_hardware(), 'precision': 'fp32',
+            'init': str(init), 'epochs': int(epochs), 'n_heldout': len(held)})
+    return collect_proxy(out)
+
+# %% ../nbs/19_general.ipynb #825f6ed2
+def collect_proxy(run_dir, dest=None) -> dict:
+    "The study's scores from its run folder (fixed methods, per arm and seed); written to `dest`."
+    run_dir = Path(run_dir)
+    res = {'fixed': json.loads((run_dir / 'fixed.json').read_text()), 'runs': {}}
+    for f in sorted(run_dir.glob('*/seed-*/score.json')):
+        r = json.loads(f.read_text())
+        res['runs'].setdefault(r['arm'], {})[str(r['seed'])] = r
+    if dest is not None:
+        Path(dest).mkdir(parents=True, exist_ok=True)
+        _write(Path(dest) / 'scores.json', res)
+        (Path(dest) / 'study.md').write_text(proxy_markdown(proxy_summary(res)) + '\n')
+    return res
+
+# %% ../nbs/19_general.ipynb #83c85749
+def _vs(per_seed: dict, ref, endpoint: str) -> dict:
+    "arm - ref over seeds (ref: per-seed dict or one number): diffs, mean, CI, sign-flip p."
+    seeds = sorted(per_seed, key=int)
+    r = lambda s: ref[s][endpoint] if isinstance(ref, dict) else ref
+    d = [per_seed[s][endpoint] - r(s) for s in seeds]
+    return {'diffs': d, 'mean': float(np.mean(d)), 'ci': bootstrap_ci(d),
+            'p': sign_flip_test(d), 'lower_in': int(sum(x < 0 for x in d)), 'n': len(d)}
+
+def proxy_summary(res: dict, endpoint: str = 'out3_holes') -> dict:
+    "The pre-registered tests: family 1 (proxy, both vs aps_acs), family 2 (arms vs before), SGM."
+    runs, fixed = res['runs'], res['fixed']
+    fam1 = {a: _vs(runs[a], runs['aps_acs'], endpoint) for a in ('proxy', 'both') if a in runs}
+    fam2 = {a: _vs(runs[a], fixed['before'][endpoint], endpoint) for a in runs}
+    for fam in (fam1, fam2):
+        for a, p in holm({a: t['p'] for a, t in fam.items()}).items():
+            fam[a]['p_holm'] = p
+            fam[a]['decision'] = ('lower' if fam[a]['mean'] < 0 else 'higher') if p < 0.05 \
+                else 'no detectable difference'
+    sgm_ = {a: {k: _vs(runs[a], fixed['SGM'][k], k) for k in PROXY_METRICS[:3]} for a in runs}
+    return {'endpoint': endpoint, 'fam1': fam1, 'fam2': fam2, 'vs_sgm': sgm_, 'res': res}
+
+# %% ../nbs/19_general.ipynb #041e2f97
+_PROXY_COLS = {'out3_holes': '> 3 px (%, holes = errors)',
+               'out1_holes': '> 1 px (%, holes = errors)',
+               'mae': 'EPE on its pixels (px)', 'density': 'density (%)'}
+
+def _proxy_rows(res: dict) -> list[str]:
+    "Table rows: the fixed methods (one value), then each arm (mean ± sd over its seeds)."
+    rows = []
+    for name, sc in res['fixed'].items():
+        rows.append(f'| {name} | ' + ' | '.join(f'{sc[k]:.2f}' for k in _PROXY_COLS) + ' |')
+    for arm, per in res['runs'].items():
+        v = lambda k: np.array([r[k] for r in per.values()])
+        cell = lambda k: f'{v(k).mean():.2f} ± {v(k).std(ddof=1):.2f}' if len(per) > 1 \
+            else f'{v(k).mean():.2f}'
+        rows.append(f'| {arm} ({len(per)} seeds) | ' + ' | '.join(map(cell, _PROXY_COLS)) + ' |')
+    return rows
+
+def _test_text(t: dict) -> str:
+    lo, hi = t['ci']
+    return (f"{t['mean']:+.2f} (95 % CI [{lo:+.2f}, {hi:+.2f}], lower in {t['lower_in']} of "
+            f"{t['n']} seeds, Holm p {t['p_holm']:.3f}: {t['decision']})")
+
+def proxy_markdown(summary: dict) -> str:
+    "The study's table, its two families of tests and the comparison with SGM, as markdown."
+    res, e = summary['res'], summary['endpoint']
+    out = ['| method | ' + ' | '.join(_PROXY_COLS.values()) + ' |', '|---|' + '---|' * 4]
+    out += _proxy_rows(res) + ['', f'Primary endpoint: {_PROXY_COLS[e]}.', '']
+    out += [f'- {a} - aps_acs: {_test_text(t)}' for a, t in summary['fam1'].items()]
+    out += [f'- {a} - before: {_test_text(t)}' for a, t in summary['fam2'].items()]
+    for a, by in summary['vs_sgm'].items():
+        parts = []
+        for k in ('out3_holes', 'out1_holes'):
+            t = by[k]
+            won = t['mean'] < 0 and t['lower_in'] == t['n']
+            parts.append(f"{_PROXY_COLS[k]} {'below' if won else 'not below'} SGM's "
+                         f"({t['mean']:+.2f} points on average, lower in {t['lower_in']} of "
+                         f"{t['n']} seeds)")
+        out.append(f'- {a} vs SGM: ' + '; '.join(parts))
+    return '\n'.join(out)

@@ -4,7 +4,7 @@
 
 # %% ../nbs/23_models.ipynb #cab43f90
 from __future__ import annotations
-import datetime, hashlib, json, os, platform, re, shutil
+import datetime, hashlib, json, os, platform, re, shutil, subprocess
 from importlib.resources import files
 from pathlib import Path
 import torch
@@ -12,7 +12,7 @@ from .engine import load_checkpoint
 
 # %% auto #0
 __all__ = ['MODELS_ENV', 'RegistryError', 'models_dir', 'sha256_file', 'list_models', 'default_model', 'model_card', 'model_path',
-           'describe_hardware', 'run_facts', 'write_json', 'register_model', 'format_card']
+           'describe_hardware', 'code_commit', 'run_facts', 'write_json', 'register_model', 'format_card']
 
 # %% ../nbs/23_models.ipynb #da31b877
 MODELS_ENV = 'BSDUAL_MODELS'
@@ -123,6 +123,18 @@ def describe_hardware() -> str:
         pass
     gpu = f', GPU {torch.cuda.get_device_name(0)}' if torch.cuda.is_available() else ''
     return f'{cpu}, {os.cpu_count()} logical CPUs{gpu}, torch {torch.__version__}'
+
+# %% ../nbs/23_models.ipynb #d1d4cb34
+def code_commit() -> str:
+    "The git commit of the bsdual checkout (with '+dirty' for uncommitted changes), or 'unknown'."
+    root = Path(__file__).resolve().parents[1]
+    try:
+        h = subprocess.run(['git', 'rev-parse', 'HEAD'], cwd=root, capture_output=True, text=True,
+                           timeout=10).stdout.strip()
+        dirty = subprocess.run(['git', 'status', '--porcelain', '--', 'bsdual', 'settings.ini'],
+                               cwd=root, capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError): return 'unknown'
+    return (h + ('+dirty' if dirty else '')) if h else 'unknown'
 
 # %% ../nbs/23_models.ipynb #6de1450c
 def _log_facts(log: Path) -> dict:

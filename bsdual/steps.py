@@ -19,7 +19,8 @@ from .metrics import disparity_metrics
 # %% auto #0
 __all__ = ['STAGES', 'STAGE_ID', 'parse_stages', 'NonFiniteLossError', 'HalvingLR', 'branch_seeds', 'stage_kind', 'build_model',
            'from_denet', 'loss_mask', 'pretrain_loss', 'per_sample', 'supervised_loss', 'unsupervised_loss',
-           'warmup_step', 'semi_step', 'bn_sees', 'teacher_loss', 'ema_update', 'evaluate']
+           'warmup_step', 'semi_step', 'bn_sees', 'teacher_loss', 'ema_update', 'proxy_targets', 'proxy_loss',
+           'evaluate']
 
 # %% ../nbs/10_training.ipynb #40137c57
 STAGES = ('pretrain', 'warmup', 'semi')
@@ -148,8 +149,8 @@ def warmup_step(net, lab: dict, cfg: Config, kind: str = 'dual', run: StepRunner
 # %% ../nbs/10_training.ipynb #6556bb36
 def semi_step(net, lab: dict, unl: list, cfg: Config, run: StepRunner = PLAIN, teachers=None):
     "Gradients of one semi-supervised step: L_full on the labelled batch, L_self on the unlabelled."
-    seen = []
-    if not (cfg.aps or cfg.acs):                  # supervised ablation: no L_self ...
+    seen, self_on, proxy_on = [], cfg.aps or cfg.acs, cfg.proxy != 'none'
+    if not (self_on or proxy_on):                 # supervised ablation: no L_self ...
         seen, unl = (unl if cfg.unlabelled_bn else []), []   # ... BN may still see them (below)
     u = len(unl)
     with run.part(last=u == 0):                   # labelled: both DEnets and both Confnets learn
@@ -163,8 +164,12 @@ def semi_step(net, lab: dict, unl: list, cfg: Config, run: StepRunner = PLAIN, t
         with run.part(last=k == u - 1):           # in L_self: only the students' DEnets learn
             out = net(ub['left'], ub['right'])
             check_outputs(out, f'unlabelled batch {k}')
-            if teachers is None: l_self, t = unsupervised_loss(out, ub, cfg)
-            else: l_self, t = teacher_loss(out, teachers, ub, cfg)    # the mean-teacher control
+            if teachers is not None: l_self, t = teacher_loss(out, teachers, ub, cfg)  # (below)
+            elif self_on: l_self, t = unsupervised_loss(out, ub, cfg)
+            else: l_self, t = 0.0, {}
+            if proxy_on:                          # SGM's checked pixels as labels (below)
+                l_p, t_p = proxy_loss(out, ub, cfg)
+                l_self, t = l_self + cfg.proxy_weight * l_p, t | t_p
             run.backward(l_self / u)              # gradients add up: L_full + mean of the u L_self
         losses['L_self' if u == 1 else f'L_self (unlabelled batch {k})'] = l_self.item()
         for n, v in t.items(): terms[n] = terms.get(n, 0.0) + v / u
@@ -194,6 +199,28 @@ def ema_update(teachers, students, decay: float):
     for t, s in zip(teachers, students):
         for pt, ps in zip(t.parameters(), s.parameters()): pt.lerp_(ps, 1.0 - decay)
         for bt, bs in zip(t.buffers(), s.buffers()): bt.copy_(bs)
+
+# %% ../nbs/10_training.ipynb #499e1dfc
+def proxy_targets(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    "(D~, valid) [B, H, W] of an unlabelled batch: its 'proxy' map where finite, match in view."
+    if 'proxy' not in batch:
+        raise ValueError("proxy = sgm, but the unlabelled batch has no 'proxy' map: make_data "
+                         "wraps the unlabelled dataset in ProxyLabels (lesson 12)")
+    D = batch['proxy'].float()                                     # [B, H, W], NaN: no label
+    x = torch.arange(D.shape[-1], device=D.device)
+    valid = torch.isfinite(D) & (x - torch.nan_to_num(D, nan=0.0) >= 0)   # match inside the crop
+    return torch.where(valid, D, torch.zeros_like(D)), valid
+
+# %% ../nbs/10_training.ipynb #dab0ec54
+def proxy_loss(out, batch: dict, cfg: Config):
+    "L_proxy: L_value (Eq. 13, no alpha) of each branch's final D on SGM's checked pixels."
+    D_p, valid = proxy_targets(batch)                              # [B, H, W]
+    mask, S = loss_mask(batch, cfg), out[0][-1]['C'].shape[1]
+    def one(i):
+        keep = gt_valid(D_p[i:i + 1], S, valid[i:i + 1], None if mask is None else mask[i:i + 1])
+        l = sum(value_loss(h[-1]['D'][i:i + 1], D_p[i:i + 1], keep, alpha=False) for h in out)
+        return l, {'proxy': l.item(), 'proxy_labelled': keep.float().mean().item()}
+    return per_sample(one, batch['left'].shape[0])
 
 # %% ../nbs/10_training.ipynb #6470ed25
 def _metrics(pred, gt, keep) -> tuple[float, float]:

@@ -20,21 +20,32 @@ def _directives(src):
     return dirs, '\n'.join(keep).strip('\n')
 
 CLAIM_MARK = '<!-- claim-summary -->'
+GENERAL_MARK = '<!-- general-summary -->'
 
 def claim_summary() -> str:
     "The claim's decided result, one line per regime, as `python -m bsdual.claim collect` wrote it."
     f = ROOT / 'experiments' / 'claim' / 'summary.md'
     return f.read_text().strip() if f.is_file() else '(no result file: experiments/claim/summary.md)'
 
+def general_summary() -> str:
+    "What to expect from the bundled model, from experiments/general/eval.json (lesson 19)."
+    f = ROOT / 'experiments' / 'general' / 'eval.json'
+    if not f.is_file(): return '(no result file: experiments/general/eval.json)'
+    sys.path.insert(0, str(ROOT))
+    from bsdual.general import eval_summary
+    return eval_summary(json.loads(f.read_text()))
+
 def render(nb_path=ROOT / 'nbs' / 'index.ipynb') -> str:
-    "Markdown text of the notebook at `nb_path` (the claim's marker replaced by its summary)."
+    "Markdown text of the notebook at `nb_path` (the result markers replaced by their summaries)."
     nb = json.loads(Path(nb_path).read_text())
     parts = []
     for c in nb['cells']:
         src = ''.join(c['source'])
         if c['cell_type'] == 'markdown':
             src = re.sub(r'\]\((\d\d_\w+\.ipynb)\)', r'](nbs/\1)', src)   # lesson links from the root
-            parts.append(src.strip('\n').replace(CLAIM_MARK, claim_summary())); continue
+            src = src.replace(CLAIM_MARK, claim_summary()) if CLAIM_MARK in src else src
+            src = src.replace(GENERAL_MARK, general_summary()) if GENERAL_MARK in src else src
+            parts.append(src.strip('\n')); continue
         if c['cell_type'] != 'code': continue
         dirs, code = _directives(src)
         if any(d.startswith(('hide', 'export', 'default_exp')) for d in dirs): continue
