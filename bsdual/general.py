@@ -30,12 +30,12 @@ from .scale import predict_scaled
 from .train import train_main
 
 # %% auto #0
-__all__ = ['OTHER_CAMERA', 'STUDY_KEYS', 'GENERAL_COMMAND', 'GENERAL_DESCRIPTION', 'PROXY_ARMS', 'PROXY_METRICS',
+__all__ = ['OTHER_CAMERA', 'STUDY_KEYS', 'GENERAL_COMMAND', 'GENERAL_DESCRIPTION', 'PROXY_ARMS', 'PROXY_METRICS', 'PROXY_REFS',
            'OtherEndoscope', 'motorcycle_pair', 'unseen_sets', 'at_scale', 'score', 'score_markdown', 'eval_summary',
            'write_pairs', 'adaptation_study', 'adaptation_control', 'teachers', 'summarize_study', 'control_summary',
            'control_markdown', 'study_markdown', 'build_general', 'compare_models', 'load_general_cfg',
            'general_parser', 'general_main', 'card_metrics', 'models_parser', 'models_main', 'held_scores',
-           'fp32_method', 'proxy_study', 'collect_proxy', 'proxy_summary', 'proxy_markdown']
+           'fp32_method', 'proxy_study', 'collect_proxy', 'proxy_summary', 'proxy_markdown', 'proxy_findings']
 
 # %% ../nbs/19_general.ipynb #e54bfc5d
 OTHER_CAMERA = dict(cast=(1.12, 0.92, 0.78), gamma=0.8, vignette=0.45, blur=0.9, noise=0.03,
@@ -381,6 +381,7 @@ def general_parser():
         q.add_argument('--model', default=None, help='registered model to start from [the default]')
         q.add_argument('--epochs', type=int, default=2)
         q.add_argument('--pairs', type=int, default=80, help='pairs of the target folder [80]')
+    x.set_defaults(epochs=1)                   # the proxy study's pre-registered length
     for q in (b, e, s, x):
         q.add_argument('--device', default=None)
     for q in (b, s, x):
@@ -577,7 +578,7 @@ def _fixed_scores(out: Path, init: Path, held, S: int, device) -> None:
         'before': held_scores(fp32_method(init, device), held)})
 
 def proxy_study(out, seeds=range(8), arms=tuple(PROXY_ARMS), model: str | None = None,
-                checkpoint=None, n_pairs: int = 80, holdout: int = 5, epochs: int = 2,
+                checkpoint=None, n_pairs: int = 80, holdout: int = 5, epochs: int = 1,
                 device=None, progress: bool = True) -> dict:
     "SGM, its labels, the model before and each adaptation arm per seed, on held-out target pairs."
     out = Path(out)
@@ -589,7 +590,11 @@ def proxy_study(out, seeds=range(8), arms=tuple(PROXY_ARMS), model: str | None =
     _fixed_scores(out, init, held, cfg.max_disp, device)
     for arm, s in ((a, s) for a in arms for s in seeds):
         run = out / arm / f'seed-{s}'
-        if (run / 'score.json').exists(): continue
+        if (run / 'score.json').exists():
+            if (e := json.loads((run / 'score.json').read_text())['epochs']) != int(epochs):
+                raise ValueError(f'{run}: scored after {e} epoch(s), not {epochs}: choose '
+                                 'another --out')
+            continue
         rep = _adapt_seed(run, target, init, s, epochs=epochs, holdout=holdout, device=device,
                           progress=progress, over={'precision': 'fp32'}, limit=4,
                           **PROXY_ARMS[arm])      # limit: adapt's own label-free report
@@ -623,8 +628,10 @@ def _vs(per_seed: dict, ref, endpoint: str) -> dict:
     return {'diffs': d, 'mean': float(np.mean(d)), 'ci': bootstrap_ci(d),
             'p': sign_flip_test(d), 'lower_in': int(sum(x < 0 for x in d)), 'n': len(d)}
 
+PROXY_REFS = ('SGM', 'SGBM, post-filters')   # the classical methods an arm must beat
+
 def proxy_summary(res: dict, endpoint: str = 'out3_holes') -> dict:
-    "The pre-registered tests: family 1 (proxy, both vs aps_acs), family 2 (arms vs before), SGM."
+    "The pre-registered tests: family 1 (proxy, both vs aps_acs), family 2 (arms vs before), SGMs."
     runs, fixed = res['runs'], res['fixed']
     fam1 = {a: _vs(runs[a], runs['aps_acs'], endpoint) for a in ('proxy', 'both') if a in runs}
     fam2 = {a: _vs(runs[a], fixed['before'][endpoint], endpoint) for a in runs}
@@ -633,8 +640,9 @@ def proxy_summary(res: dict, endpoint: str = 'out3_holes') -> dict:
             fam[a]['p_holm'] = p
             fam[a]['decision'] = ('lower' if fam[a]['mean'] < 0 else 'higher') if p < 0.05 \
                 else 'no detectable difference'
-    sgm_ = {a: {k: _vs(runs[a], fixed['SGM'][k], k) for k in PROXY_METRICS[:3]} for a in runs}
-    return {'endpoint': endpoint, 'fam1': fam1, 'fam2': fam2, 'vs_sgm': sgm_, 'res': res}
+    vs = {ref: {a: {k: _vs(runs[a], fixed[ref][k], k) for k in PROXY_METRICS[:3]} for a in runs}
+          for ref in PROXY_REFS if ref in fixed}
+    return {'endpoint': endpoint, 'fam1': fam1, 'fam2': fam2, 'vs': vs, 'res': res}
 
 # %% ../nbs/19_general.ipynb #041e2f97
 _PROXY_COLS = {'out3_holes': '> 3 px (%, holes = errors)',
@@ -658,6 +666,12 @@ def _test_text(t: dict) -> str:
     return (f"{t['mean']:+.2f} (95 % CI [{lo:+.2f}, {hi:+.2f}], lower in {t['lower_in']} of "
             f"{t['n']} seeds, Holm p {t['p_holm']:.3f}: {t['decision']})")
 
+def _beats(t: dict, k: str, ref: str) -> str:
+    "Whether an arm's endpoint is below a classical method's: mean lower and lower in every seed."
+    won = t['mean'] < 0 and t['lower_in'] == t['n']
+    return (f"{_PROXY_COLS[k]} {'below' if won else 'not below'} {ref}'s ({t['mean']:+.2f} "
+            f"points on average, lower in {t['lower_in']} of {t['n']} seeds)")
+
 def proxy_markdown(summary: dict) -> str:
     "The study's table, its two families of tests and the comparison with SGM, as markdown."
     res, e = summary['res'], summary['endpoint']
@@ -665,13 +679,30 @@ def proxy_markdown(summary: dict) -> str:
     out += _proxy_rows(res) + ['', f'Primary endpoint: {_PROXY_COLS[e]}.', '']
     out += [f'- {a} - aps_acs: {_test_text(t)}' for a, t in summary['fam1'].items()]
     out += [f'- {a} - before: {_test_text(t)}' for a, t in summary['fam2'].items()]
-    for a, by in summary['vs_sgm'].items():
-        parts = []
-        for k in ('out3_holes', 'out1_holes'):
-            t = by[k]
-            won = t['mean'] < 0 and t['lower_in'] == t['n']
-            parts.append(f"{_PROXY_COLS[k]} {'below' if won else 'not below'} SGM's "
-                         f"({t['mean']:+.2f} points on average, lower in {t['lower_in']} of "
-                         f"{t['n']} seeds)")
-        out.append(f'- {a} vs SGM: ' + '; '.join(parts))
+    for ref, arms in summary['vs'].items():
+        for a, by in arms.items():
+            out.append(f'- {a} vs {ref}: ' + '; '.join(_beats(by[k], k, ref)
+                                                     for k in ('out3_holes', 'out1_holes')))
     return '\n'.join(out)
+
+# %% ../nbs/19_general.ipynb #86e047c7
+def proxy_findings(summary: dict) -> str:
+    "The study's result in sentences: the decisions, the best arm, and its gap to SGM and SGBM."
+    runs, fx, e = summary['res']['runs'], summary['res']['fixed'], summary['endpoint']
+    mean = {a: float(np.mean([r[e] for r in per.values()])) for a, per in runs.items()}
+    best = min(mean, key=mean.get)
+    word = {'lower': 'lowers', 'higher': 'raises', 'no detectable difference':
+            'makes no detectable difference to'}
+    rate = 'the ' + _PROXY_COLS[e].split(' (')[0] + ' rate (holes counted as errors)'
+    out = [f"Against the paper's APS + ACS, `{a}` {word[t['decision']]} {rate} "
+           f"({t['mean']:+.2f} points, Holm p {t['p_holm']:.3f})." for a, t in
+           summary['fam1'].items()]
+    out += [f"Against the model before adaptation, `{a}` {word[t['decision']]} it "
+            f"({t['mean']:+.2f} points, Holm p {t['p_holm']:.3f})." for a, t in
+            summary['fam2'].items()]
+    gaps = [f"{ref} ({fx[ref][e]:.1f} %: {summary['vs'][ref][best][e]['mean']:+.1f} points, lower "
+            f"in {summary['vs'][ref][best][e]['lower_in']} of {summary['vs'][ref][best][e]['n']} "
+            f"seeds)" for ref in summary['vs']]
+    out.append(f"The best arm, `{best}`, reaches {mean[best]:.1f} % against " + ' and '.join(gaps)
+               + '.')
+    return ' '.join(out)
