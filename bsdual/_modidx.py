@@ -583,7 +583,6 @@ d = { 'settings': {'branch': 'main', 'doc_baseurl': '/', 'doc_host': '', 'git_ur
                                 'bsdual.general._start': ('general.html#_start', 'bsdual/general.py'),
                                 'bsdual.general._test_text': ('general.html#_test_text', 'bsdual/general.py'),
                                 'bsdual.general._vs': ('general.html#_vs', 'bsdual/general.py'),
-                                'bsdual.general._write': ('general.html#_write', 'bsdual/general.py'),
                                 'bsdual.general.adaptation_control': ('general.html#adaptation_control', 'bsdual/general.py'),
                                 'bsdual.general.adaptation_study': ('general.html#adaptation_study', 'bsdual/general.py'),
                                 'bsdual.general.at_scale': ('general.html#at_scale', 'bsdual/general.py'),

@@ -22,7 +22,8 @@ from .dual import predict_pair
 from .experiments import auroc, parse_seeds
 from .metrics import summarize
 from .models import (MODELS_ENV, code_commit, default_model, describe_hardware, format_card,
-                           list_models, model_card, model_path, models_dir, register_model)
+                           list_models, model_card, model_path, models_dir, register_model,
+                           write_json)
 from .pairs import write_disp
 from .predict import Predictor, evaluate, load_checkpoint
 from .rectify import to_u8
@@ -561,17 +562,11 @@ def fp32_method(path, device=None):
     "A method (left, right) -> disparity of a checkpoint, at scale 1 in float32."
     return at_scale(Predictor.from_checkpoint(path, device=device, precision='fp32'), 1.0)
 
-def _write(path: Path, obj) -> None:
-    "JSON written aside, then renamed (never half a file)."
-    tmp = path.with_name(path.name + '.tmp')
-    tmp.write_text(json.dumps(obj, indent=1))
-    tmp.replace(path)
-
 # %% ../nbs/19_general.ipynb #71a062be
 def _fixed_scores(out: Path, init: Path, held, S: int, device) -> None:
     "SGM, SGBM, the proxy labels and the model before adaptation on the held-out pairs."
     if (out / 'fixed.json').exists(): return
-    _write(out / 'fixed.json', {
+    write_json(out / 'fixed.json', {
         'SGM': held_scores(lambda l, r: sgm(l, r, S), held),
         'SGBM, post-filters': held_scores(lambda l, r: sgbm(l, r, S), held),
         'SGM proxy labels': held_scores(lambda l, r: sgm_proxy(l, r, S), held),
@@ -598,7 +593,7 @@ def proxy_study(out, seeds=range(8), arms=tuple(PROXY_ARMS), model: str | None =
         rep = _adapt_seed(run, target, init, s, epochs=epochs, holdout=holdout, device=device,
                           progress=progress, over={'precision': 'fp32'}, limit=4,
                           **PROXY_ARMS[arm])      # limit: adapt's own label-free report
-        _write(run / 'score.json', {
+        write_json(run / 'score.json', {
             'arm': arm, 'seed': int(s), **held_scores(fp32_method(rep['model'], device), held),
             'wall_time_s': rep['wall_time_s'], 'global_step': rep['global_step'],
             'commit': code_commit(), 'hardware': describe_hardware(), 'precision': 'fp32',
@@ -615,7 +610,7 @@ def collect_proxy(run_dir, dest=None) -> dict:
         res['runs'].setdefault(r['arm'], {})[str(r['seed'])] = r
     if dest is not None:
         Path(dest).mkdir(parents=True, exist_ok=True)
-        _write(Path(dest) / 'scores.json', res)
+        write_json(Path(dest) / 'scores.json', res)
         (Path(dest) / 'study.md').write_text(proxy_markdown(proxy_summary(res)) + '\n')
     return res
 
