@@ -20,10 +20,10 @@ from .data import (FlyingShapes, HELD_OUT_TEXTURES, Interleave, NaturalShapes,
 from .datasets import get_dataset, synthetic_dataset
 from .dual import predict_pair
 from .experiments import auroc, parse_seeds
-from .metrics import summarize
+from .metrics import disparity_metrics, summarize, to_numpy
 from .models import (MODELS_ENV, code_commit, default_model, describe_hardware, format_card,
                            list_models, model_card, model_path, models_dir, register_model,
-                           write_json)
+                           update_card, write_json)
 from .pairs import write_disp
 from .predict import Predictor, evaluate, load_checkpoint
 from .rectify import to_u8
@@ -31,12 +31,13 @@ from .scale import predict_scaled
 from .train import train_main
 
 # %% auto #0
-__all__ = ['OTHER_CAMERA', 'STUDY_KEYS', 'GENERAL_COMMAND', 'GENERAL_DESCRIPTION', 'PROXY_ARMS', 'PROXY_METRICS', 'PROXY_REFS',
-           'OtherEndoscope', 'motorcycle_pair', 'unseen_sets', 'at_scale', 'score', 'score_markdown', 'eval_summary',
-           'write_pairs', 'adaptation_study', 'adaptation_control', 'teachers', 'summarize_study', 'control_summary',
-           'control_markdown', 'study_markdown', 'build_general', 'compare_models', 'load_general_cfg',
-           'general_parser', 'general_main', 'card_metrics', 'models_parser', 'models_main', 'held_scores',
-           'fp32_method', 'proxy_study', 'collect_proxy', 'proxy_summary', 'proxy_markdown', 'proxy_findings']
+__all__ = ['OTHER_CAMERA', 'SGBM_ROW', 'STUDY_KEYS', 'GENERAL_COMMAND', 'GENERAL_DESCRIPTION', 'PROXY_ARMS', 'PROXY_METRICS',
+           'PROXY_REFS', 'OtherEndoscope', 'motorcycle_pair', 'unseen_sets', 'at_scale', 'ref_masks', 'score',
+           'score_markdown', 'vs_sgbm', 'eval_summary', 'write_pairs', 'adaptation_study', 'adaptation_control',
+           'teachers', 'summarize_study', 'control_summary', 'control_markdown', 'study_markdown', 'build_general',
+           'compare_models', 'load_general_cfg', 'general_parser', 'general_main', 'card_metrics', 'models_parser',
+           'models_main', 'held_scores', 'fp32_method', 'proxy_study', 'collect_proxy', 'proxy_summary',
+           'proxy_markdown', 'proxy_findings']
 
 # %% ../nbs/19_general.ipynb #e54bfc5d
 OTHER_CAMERA = dict(cast=(1.12, 0.92, 0.78), gamma=0.8, vignette=0.45, blur=0.9, noise=0.03,
@@ -106,40 +107,86 @@ def at_scale(P, scale='auto'):
     return run
 
 # %% ../nbs/19_general.ipynb #81a023ab
-def score(method, sets: dict, limit: int | None = None) -> dict:
-    "Mean EPE, >3 px (also counting holes as errors), density and pair count of a method per set."
+def _pair_scores(d, s: dict, mask=None) -> dict:
+    "One pair: EPE, > 1 / > 3 px (holes as errors), density; the same on the pixels of `mask`."
+    valid = to_numpy(s['valid'], bool)                              # [H, W]
+    m = disparity_metrics(d, s['disp'], valid)
+    r = {'epe': m['mae'], 'out1_holes': m['out1_holes'], 'out3': m['out3'],
+         'out3_holes': m['out3_holes'], 'density': m['density']}
+    if mask is not None:
+        q = disparity_metrics(d, s['disp'], valid & mask)
+        r.update(epe_ref=q['mae'], out1_ref=q['out1_holes'], out3_ref=q['out3_holes'],
+                 ref_density=100.0 * float(mask[valid].mean()) if valid.any() else math.nan)
+    return r
+
+# %% ../nbs/19_general.ipynb #f42e3ce2
+def ref_masks(ref, sets: dict, limit: int | None = None) -> dict:
+    "Per set, one bool mask [H, W] per pair: where the method `ref` gives a disparity."
     out = {}
     for k, ds in sets.items():
-        s = summarize(evaluate(method, ds, k, limit=limit, progress=False))
-        out[k] = {'epe': round(s['mae']['mean'], 3), 'out3': round(s['out3']['mean'], 2),
-                  'out3_holes': round(s['out3_holes']['mean'], 2),
-                  'density': round(s['density']['mean'], 1), 'n': int(s['mae']['n'])}
+        n = len(ds) if limit is None else min(limit, len(ds))
+        out[k] = [np.isfinite(ref(ds[i]['left'], ds[i]['right'])) for i in range(n)]
+    return out
+
+# %% ../nbs/19_general.ipynb #6255398b
+def score(method, sets: dict, limit: int | None = None, masks: dict | None = None) -> dict:
+    "Per set: mean EPE, > 1 / > 3 px (holes as errors), density, pairs; on `masks` too if given."
+    out = {}
+    for k, ds in sets.items():
+        n = len(ds) if limit is None else min(limit, len(ds))
+        if n == 0 or 'disp' not in ds[0]:
+            raise ValueError(f'score: the set {k!r} has no labelled pairs')
+        rows = [_pair_scores(method(ds[i]['left'], ds[i]['right']), ds[i],
+                             None if masks is None else masks[k][i]) for i in range(n)]
+        s = summarize(rows)
+        out[k] = {m: round(v['mean'], 3 if m.startswith('epe') else 2) for m, v in s.items()}
+        out[k]['n'] = n
     return out
 
 # %% ../nbs/19_general.ipynb #33539d78
-def score_markdown(table: dict) -> str:
-    "A markdown table: one row per method; per test set EPE / >3 px with holes as errors."
-    sets = list(next(iter(table.values())))
+def score_markdown(table: dict, on: str = 'all') -> str:
+    "A markdown table per method and set: all pixels (on='all') or the reference's (on='ref')."
     first = next(iter(table.values()))
+    sets = list(first)
     rows = ['| method | ' + ' | '.join(f'{k} (n = {first[k]["n"]})' for k in sets) + ' |',
             '|---|' + '---|' * len(sets)]
+    def cell(v):
+        if on == 'ref':
+            return f'{v["epe_ref"]:.2f} px, {v["out1_ref"]:.1f} / {v["out3_ref"]:.1f} %'
+        dense = f' ({v["density"]:.0f} % dense)' if v['density'] < 99.95 else ''
+        return f'{v["out1_holes"]:.1f} / {v["out3_holes"]:.1f} %' + dense
     for m, r in table.items():
-        cell = lambda v: f'{v["epe"]:.2f} px / {v["out3_holes"]:.1f} %' + (
-            f' ({v["density"]:.0f} % dense)' if v['density'] < 99.95 else '')
+        if on == 'ref' and 'epe_ref' not in next(iter(r.values())):
+            continue
         rows.append(f'| {m} | ' + ' | '.join(cell(r[k]) for k in sets) + ' |')
     return '\n'.join(rows)
 
 # %% ../nbs/19_general.ipynb #dcfab6a7
+SGBM_ROW = 'SGBM, post-filters (OpenCV, S = 96)'
+
+def vs_sgbm(table: dict, row: str) -> dict:
+    "Per set and rate (> 1, > 3 px, holes as errors): row - SGBM in points, and who wins."
+    g, s = table[row], table[SGBM_ROW]
+    return {k: {m: {'model': g[k][m], 'sgbm': s[k][m], 'gap': round(g[k][m] - s[k][m], 2),
+                    'wins': g[k][m] < s[k][m]} for m in ('out1_holes', 'out3_holes')}
+            for k in g}
+
+# %% ../nbs/19_general.ipynb #13c81684
 def eval_summary(table: dict) -> str:
-    "What to expect from the bundled model, in one sentence from `compare_models`'s table."
-    g = next(v for k, v in table.items() if k.startswith('general') and k.endswith('scale 1'))
-    s = next(v for k, v in table.items() if k.startswith('SGM'))
+    "What to expect from the bundled model, in sentences from `compare_models`'s table."
+    row = next(k for k in table if k.startswith('general') and k.endswith('scale 1'))
+    g, s, v = table[row], table[SGBM_ROW], vs_sgbm(table, row)
     mb, f = 'Middlebury Motorcycle', lambda x, d=1: f'{x:.{d}f}'
-    return (f"The bundled model is good near its training domain "
-            f"({f(g['endoscopic test']['epe'], 2)} px EPE on unseen synthetic endoscopic scenes) "
-            f"and weak off it: on the real {mb} pair it errs by "
-            f"{f(g[mb]['epe'])} px where OpenCV's SGM errs by {f(s[mb]['epe'])} px, and a camera "
-            f"that vignettes breaks it ({f(g['another endoscope']['epe'])} px).")
+    won = lambda m: sum(r[m]['wins'] for r in v.values())
+    return (f"Against OpenCV's SGBM with its post-filters, holes counted as errors, the bundled "
+            f"model (scale 1) has fewer > 3 px errors on {won('out3_holes')} of the {len(v)} "
+            f"test sets and fewer > 1 px errors on {won('out1_holes')}. Near its training "
+            f"domain it is good ({f(g['endoscopic test']['epe'], 2)} px EPE on unseen synthetic "
+            f"endoscopic scenes); on the real {mb} pair it has "
+            f"{f(g[mb]['out1_holes'])} % / {f(g[mb]['out3_holes'])} % of pixels wrong by > 1 / "
+            f"> 3 px against SGBM's {f(s[mb]['out1_holes'])} % / {f(s[mb]['out3_holes'])} %, "
+            f"and on the pixels SGBM keeps it errs by {f(g[mb]['epe_ref'])} px against SGBM's "
+            f"{f(s[mb]['epe_ref'])} px.")
 
 # %% ../nbs/19_general.ipynb #1898e7b7
 def write_pairs(ds, root, n: int | None = None) -> Path:
@@ -327,23 +374,36 @@ def build_general(out='runs/general', resume: bool = False, registry=None, name:
         rc = train_main(argv)
         if rc: raise SystemExit(rc)
     P = Predictor.from_checkpoint(out / 'model.pt', device=device)
-    metrics = score(at_scale(P), unseen_sets(P.cfg, n))
+    sets = unseen_sets(P.cfg, n)
+    metrics = score(at_scale(P), sets, masks=ref_masks(baseline('sgbm', P.cfg.max_disp), sets))
     return register_model(out / 'model.pt', name, registry=registry, command=GENERAL_COMMAND,
                           metrics=metrics, description=GENERAL_DESCRIPTION, default=default)
 
 # %% ../nbs/19_general.ipynb #9d82429c
-def compare_models(out, n: int = 32, device=None) -> dict:
-    "The bundled models and SGM on the unseen sets: OUT/eval.json and eval.md."
-    sets = unseen_sets(load_general_cfg(), n)
-    G = Predictor.pretrained('general', device=device)
-    T = Predictor.pretrained('tiny-demo', device=device)
-    table = {'general (S = 96), scale 1': score(at_scale(G, 1.0), sets),
-             'general (S = 96), --scale auto': score(at_scale(G), sets),
-             'tiny-demo (S = 48), --scale auto': score(at_scale(T), sets),
-             'SGM (OpenCV, S = 96)': score(baseline('sgm', 96), sets)}
+def compare_models(out, n: int = 32, device=None, card: bool = False, registry=None) -> dict:
+    "The bundled models, SGM and SGBM on the unseen sets: OUT/eval.json and eval.md (+ the card)."
+    cfg = load_general_cfg()
+    S, sets = cfg.max_disp, unseen_sets(cfg, n)
+    masks = ref_masks(baseline('sgbm', S), sets)
+    G = Predictor.pretrained('general', registry=registry, device=device, precision='fp32')
+    T = Predictor.pretrained('tiny-demo', registry=registry, device=device, precision='fp32')
+    run = lambda m: score(m, sets, masks=masks)
+    table = {f'general (S = {S}), scale 1': run(at_scale(G, 1.0)),
+             f'general (S = {S}), --scale auto': run(at_scale(G)),
+             f'tiny-demo (S = {T.cfg.max_disp}), --scale auto': run(at_scale(T)),
+             f'SGM (bsdual sgm, S = {S})': run(baseline('sgm', S)),
+             SGBM_ROW.replace('96', str(S)): run(baseline('sgbm', S))}
     out = Path(out); out.mkdir(parents=True, exist_ok=True)
-    (out / 'eval.json').write_text(json.dumps(table, indent=1))
-    (out / 'eval.md').write_text(score_markdown(table) + '\n')
+    write_json(out / 'eval.json', table)
+    where = f'{describe_hardware()}, float32, bsdual {code_commit()}'
+    (out / 'eval.md').write_text(
+        f'Measured on {where}.\n\n**All pixels** (> 1 / > 3 px, a hole counts as an error):'
+        '\n\n' + score_markdown(table)
+        + "\n\n**On SGBM's pixels** (EPE, > 1 / > 3 px where OpenCV SGBM with its post-filters "
+        'answers):\n\n' + score_markdown(table, on='ref') + '\n')
+    if card:
+        update_card('general', registry, metrics=table[f'general (S = {S}), --scale auto'],
+                    metrics_measured=where)
     return table
 
 # %% ../nbs/19_general.ipynb #dda63f0a
@@ -368,6 +428,8 @@ def general_parser():
     e = sub.add_parser('evaluate', help='the registered models and SGM on the unseen test sets')
     e.add_argument('--out', default='experiments/general')
     e.add_argument('--n', type=int, default=32, help='pairs per synthetic test set [32]')
+    e.add_argument('--card', action='store_true',
+                   help="also write the default model's row (--scale auto) into its card")
     s = sub.add_parser('study', help='adaptation to another endoscope, over seeds')
     s.add_argument('--out', default='experiments/adapt')
     s.add_argument('--seeds', default='0-4', help="e.g. '0-4' or '0,3' [0-4]")
@@ -410,7 +472,8 @@ def _general(argv) -> int:
         print(format_card(card))
     elif a.cmd == 'evaluate':
         if a.n < 1: raise ValueError(f'--n {a.n}: must be >= 1')
-        print(score_markdown(compare_models(a.out, a.n, device=a.device)))
+        t = compare_models(a.out, a.n, device=a.device, card=a.card)
+        print(score_markdown(t) + '\n\n' + score_markdown(t, on='ref'))
     elif a.cmd == 'proxy':
         _proxy_cmd(a)
     else:

@@ -12,7 +12,8 @@ from .engine import load_checkpoint
 
 # %% auto #0
 __all__ = ['MODELS_ENV', 'RegistryError', 'models_dir', 'sha256_file', 'list_models', 'default_model', 'model_card', 'model_path',
-           'describe_hardware', 'code_commit', 'run_facts', 'write_json', 'register_model', 'format_card']
+           'describe_hardware', 'code_commit', 'run_facts', 'write_json', 'register_model', 'update_card',
+           'format_card']
 
 # %% ../nbs/23_models.ipynb #da31b877
 MODELS_ENV = 'BSDUAL_MODELS'
@@ -237,6 +238,21 @@ def register_model(
         _clear_default(d, name)
     write_json(d / f'{name}.json', card)
     return card
+
+# %% ../nbs/23_models.ipynb #d7b3d48b
+_CARD_IDENTITY = ('name', 'file', 'sha256', 'size_bytes', 'default')
+
+def update_card(name: str, registry=None, **fields) -> dict:
+    "Set `fields` (e.g. metrics=...) on the card of registered model `name`; the new card."
+    bad = sorted(set(fields) & set(_CARD_IDENTITY))
+    if bad:
+        raise RegistryError(f'update_card: {", ".join(bad)} tie the card to its checkpoint; '
+                            'register the model again instead')
+    c = model_card(name, registry)
+    path = Path(c.pop('_card'))
+    c.update(fields)
+    write_json(path, c)
+    return model_card(name, registry)
 
 # %% ../nbs/23_models.ipynb #ba6f312b
 def format_card(c: dict) -> str:
