@@ -129,6 +129,12 @@ class _Data(_Supervision):
     hflip: bool = _f(True, 'random horizontal flip (with view swap) of training pairs')
     gamma_range: tuple[float, ...] = _f((0.8, 1.2), 'random gamma range')
     brightness_range: tuple[float, ...] = _f((0.8, 1.2), 'random brightness factor range')
+    # a random camera (not in the paper; bsdual.data.draw_camera, lesson 01)
+    camera_p: float = _f(0.0, 'probability that a training pair is seen through a random camera '
+                         '(vignetting, colour cast, blur); 0 = off')
+    vignette_max: float = _f(0.5, 'strongest vignetting: corners darkened by up to this fraction')
+    cast_max: float = _f(0.15, 'largest change of a colour channel gain, drawn per view')
+    blur_max: float = _f(1.0, 'largest Gaussian blur sigma (px), drawn per view')
     # protocol
     pretrain_epochs: int = _f(10, 'epochs of DEnet pre-training (SceneFlow in the paper)')
     warmup_epochs: int = _f(300, 'epochs of the supervised warm-up stage')
@@ -346,6 +352,10 @@ def _check_input(c: Config, source: str):
     for k in ('gamma_range', 'brightness_range'):
         r = getattr(c, k)
         _check(len(r) == 2 and 0 < r[0] <= r[1], k, 'two numbers 0 < lo <= hi', source)
+    _check(0 <= c.camera_p <= 1, 'camera_p', f'{c.camera_p}: must be in [0, 1]', source)
+    for k in ('vignette_max', 'cast_max'):
+        _check(0 <= getattr(c, k) < 1, k, f'{getattr(c, k)}: must be in [0, 1)', source)
+    _check(0 <= c.blur_max <= 5, 'blur_max', f'{c.blur_max}: must be in [0, 5] px', source)
 
 # %% ../nbs/00_config.ipynb #75b379d6
 def validate(c: Config, source: str = 'override') -> Config:

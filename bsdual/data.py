@@ -16,9 +16,10 @@ from .renderer import (SS, blob_field, colourful_texture, compose_layers, endosc
 
 # %% auto #0
 __all__ = ['TRAIN_TEXTURES', 'HELD_OUT_TEXTURES', 'DataError', 'stereo_Q', 'warp_right_to_left', 'SyntheticStereo',
-           'FlyingShapes', 'reflective_mask', 'sanitize_disp', 'check_sample', 'hflip_stereo', 'Augment', 'item_seed',
-           'AugmentedDataset', 'pad_to_multiple', 'unpad', 'collate', 'texture_image', 'natural_texture',
-           'NaturalShapes', 'Interleave', 'general_dataset']
+           'FlyingShapes', 'reflective_mask', 'sanitize_disp', 'check_sample', 'hflip_stereo', 'crop_stereo', 'Augment',
+           'item_seed', 'AugmentedDataset', 'vignette_gain', 'gaussian_blur', 'draw_camera', 'apply_camera',
+           'pad_to_multiple', 'unpad', 'collate', 'texture_image', 'natural_texture', 'NaturalShapes', 'Interleave',
+           'general_dataset']
 
 # %% ../nbs/01_data.ipynb #102701b7
 class DataError(ValueError):
@@ -301,6 +302,20 @@ def hflip_stereo(s: dict) -> dict:
         out['Q'] = Q
     return out
 
+# %% ../nbs/01_data.ipynb #e8ea8d51
+def crop_stereo(s: dict, y0: int, x0: int, ch: int, cw: int) -> dict:
+    "The ch x cw window at (y0, x0) of every map of s; Q follows; matches must stay inside."
+    s = {k: v[..., y0:y0 + ch, x0:x0 + cw] if _is_map(k, v) else v for k, v in s.items()}
+    if 'Q' in s: s['Q'] = s['Q'].clone(); s['Q'][0, 3] += x0; s['Q'][1, 3] += y0
+    xs = torch.arange(cw, dtype=torch.float32)                     # [cw]
+    for d, v, sign in (('disp', 'valid', -1), ('disp_right', 'valid_right', 1)):
+        if d in s:
+            x_m = xs + sign * s[d]                                  # [ch, cw]
+            s[v] = s[v] & (x_m >= 0) & (x_m <= cw - 1)
+            s[d] = torch.where(s[v], s[d], torch.zeros_like(s[d]))
+    if 'valid_noc' in s and 'valid' in s: s['valid_noc'] = s['valid_noc'] & s['valid']
+    return s
+
 # %% ../nbs/01_data.ipynb #539a3859
 class Augment:
     ("Training augmentation: random crop, stereo flip (view swap), gamma and brightness; "
@@ -329,17 +344,9 @@ def _augment_call(self: Augment, sample: dict, g: torch.Generator | None = None)
     coin = float(torch.rand((), generator=g)) < 0.5
     pg = [(self._rand(g, *c.gamma_range), self._rand(g, *c.brightness_range))
           for _ in range(2 if self.asymmetric else 1)]
-    # the same window in both views
-    s = {k: v[..., y0:y0 + ch, x0:x0 + cw] if _is_map(k, v) else v for k, v in s.items()}
-    if 'Q' in s: s['Q'] = s['Q'].clone(); s['Q'][0, 3] += x0; s['Q'][1, 3] += y0
-    xs = torch.arange(cw, dtype=torch.float32)
-    # matches must stay inside the crop
-    for d, v, sign in (('disp', 'valid', -1), ('disp_right', 'valid_right', 1)):
-        if d in s:
-            x_m = xs + sign * s[d]
-            s[v] = s[v] & (x_m >= 0) & (x_m <= cw - 1)
-            s[d] = torch.where(s[v], s[d], torch.zeros_like(s[d]))
-    if 'valid_noc' in s and 'valid' in s: s['valid_noc'] = s['valid_noc'] & s['valid']
+    cam = draw_camera(c, g) if c.camera_p > 0 else None        # drawn last: old streams kept
+    s = crop_stereo(s, y0, x0, ch, cw)
+    if cam is not None: s = apply_camera(s, cam, (y0, x0), (H, W))
     flip = c.hflip and coin and ('disp' not in s or 'disp_right' in s)
     if flip: s = hflip_stereo(s)
     s['flipped'] = flip
@@ -372,6 +379,51 @@ class AugmentedDataset(Dataset):
         "Item i of base, augmented with a generator seeded from (seed, epoch, i)."
         g = torch.Generator().manual_seed(item_seed(self.seed, self.epoch, int(i)))
         return self.aug(self.base[i], g)
+
+# %% ../nbs/01_data.ipynb #0d68f1a9
+def vignette_gain(H: int, W: int, v: float, centre=(0.0, 0.0), window=None) -> torch.Tensor:
+    "The lens gain 1 - v r^2 of a full H x W frame (centre shifted by a fraction of H, W) [h, w]."
+    y0, x0, h, w = window or (0, 0, H, W)
+    cy, cx = (H - 1) / 2 + centre[0] * H, (W - 1) / 2 + centre[1] * W
+    yy = torch.arange(y0, y0 + h, dtype=torch.float32)[:, None]      # [h, 1]
+    xx = torch.arange(x0, x0 + w, dtype=torch.float32)[None, :]      # [1, w]
+    r2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / ((W / 2) ** 2 + (H / 2) ** 2)
+    return 1 - v * r2
+
+# %% ../nbs/01_data.ipynb #fe6bff21
+def gaussian_blur(img: torch.Tensor, sigma: float) -> torch.Tensor:
+    "A separable Gaussian blur of img [C, H, W] (reflected borders); sigma < 0.1 px: unchanged."
+    if sigma < 0.1:
+        return img
+    r = max(1, math.ceil(3 * sigma))
+    x = torch.arange(-r, r + 1, dtype=img.dtype)
+    k = torch.exp(-x ** 2 / (2 * sigma ** 2))
+    k, C = k / k.sum(), img.shape[0]
+    y = F.pad(img[None], (r, r, r, r), mode='reflect')              # [1, C, H + 2r, W + 2r]
+    y = F.conv2d(y, k.view(1, 1, 1, -1).expand(C, 1, 1, -1), groups=C)
+    y = F.conv2d(y, k.view(1, 1, -1, 1).expand(C, 1, -1, 1), groups=C)
+    return y[0]
+
+# %% ../nbs/01_data.ipynb #f440490f
+def draw_camera(c, g: torch.Generator | None = None) -> dict | None:
+    "A random camera for one pair (config c: camera_p, vignette_max, cast_max, blur_max), or None."
+    u = lambda lo, hi: lo + (hi - lo) * float(torch.rand((), generator=g))
+    on = u(0, 1) < c.camera_p
+    cam = dict(v=u(0, c.vignette_max), centre=(u(-0.1, 0.1), u(-0.1, 0.1)),
+               cast=[[u(1 - c.cast_max, 1 + c.cast_max) for _ in range(3)] for _ in range(2)],
+               sigma=[u(0, c.blur_max) for _ in range(2)])
+    return cam if on else None
+
+def apply_camera(s: dict, cam: dict, corner=(0, 0), frame=None) -> dict:
+    "Sample s seen through `cam`: its views vignetted, cast and blurred (crop at `corner`)."
+    h, w = s['left'].shape[-2:]
+    H, W = frame or (h, w)
+    gain = vignette_gain(H, W, cam['v'], cam['centre'], (*corner, h, w))        # [h, w]
+    out = dict(s)
+    for k, cast, sigma in zip(('left', 'right'), cam['cast'], cam['sigma']):
+        x = s[k] * gain * torch.tensor(cast, dtype=s[k].dtype)[:, None, None]  # [3, h, w]
+        out[k] = gaussian_blur(x, sigma).clamp(0, 1)
+    return out
 
 # %% ../nbs/01_data.ipynb #01f9a0d0
 def pad_to_multiple(x: torch.Tensor, m: int = 16):

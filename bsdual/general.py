@@ -33,11 +33,11 @@ from .train import train_main
 # %% auto #0
 __all__ = ['OTHER_CAMERA', 'SGBM_ROW', 'STUDY_KEYS', 'GENERAL_COMMAND', 'GENERAL_DESCRIPTION', 'PROXY_ARMS', 'PROXY_METRICS',
            'PROXY_REFS', 'OtherEndoscope', 'motorcycle_pair', 'unseen_sets', 'at_scale', 'ref_masks', 'score',
-           'score_markdown', 'vs_sgbm', 'eval_summary', 'write_pairs', 'adaptation_study', 'adaptation_control',
-           'teachers', 'summarize_study', 'control_summary', 'control_markdown', 'study_markdown', 'build_general',
-           'compare_models', 'load_general_cfg', 'general_parser', 'general_main', 'card_metrics', 'models_parser',
-           'models_main', 'held_scores', 'fp32_method', 'proxy_study', 'collect_proxy', 'proxy_summary',
-           'proxy_markdown', 'proxy_findings']
+           'score_markdown', 'vs_sgbm', 'sgbm_markdown', 'eval_summary', 'write_pairs', 'adaptation_study',
+           'adaptation_control', 'teachers', 'summarize_study', 'control_summary', 'control_markdown', 'study_markdown',
+           'build_command', 'build_general', 'curve_point', 'follow_curve', 'compare_models', 'load_general_cfg',
+           'general_parser', 'general_main', 'card_metrics', 'models_parser', 'models_main', 'held_scores',
+           'fp32_method', 'proxy_study', 'collect_proxy', 'proxy_summary', 'proxy_markdown', 'proxy_findings']
 
 # %% ../nbs/19_general.ipynb #e54bfc5d
 OTHER_CAMERA = dict(cast=(1.12, 0.92, 0.78), gamma=0.8, vignette=0.45, blur=0.9, noise=0.03,
@@ -170,6 +170,15 @@ def vs_sgbm(table: dict, row: str) -> dict:
     return {k: {m: {'model': g[k][m], 'sgbm': s[k][m], 'gap': round(g[k][m] - s[k][m], 2),
                     'wins': g[k][m] < s[k][m]} for m in ('out1_holes', 'out3_holes')}
             for k in g}
+
+# %% ../nbs/19_general.ipynb #3f09201a
+def sgbm_markdown(table: dict, rows) -> str:
+    "Rows of `table` against SGBM (post-filters, holes as errors) per set: > 1 and > 3 px, gaps."
+    head = ['| model | set | > 1 px (%): model / SGBM (gap) | > 3 px (%): model / SGBM (gap) |',
+            '|---|---|---|---|']
+    cell = lambda r: f"{r['model']:.1f} / {r['sgbm']:.1f} ({r['gap']:+.1f})"
+    return '\n'.join(head + [f"| {row} | {k} | {cell(v['out1_holes'])} | {cell(v['out3_holes'])} |"
+                             for row in rows for k, v in vs_sgbm(table, row).items()])
 
 # %% ../nbs/19_general.ipynb #13c81684
 def eval_summary(table: dict) -> str:
@@ -364,24 +373,63 @@ GENERAL_DESCRIPTION = ('The generalisation model (preset general, S = 96): pre-t
                        'unlabelled endoscopic scenes. The default of bsdual predict; adapt it to '
                        'your endoscope with bsdual adapt.')
 
+def build_command(out, preset: str = 'general') -> str:
+    "The `bsdual general build` command line of a run folder and preset (for the card)."
+    return f'bsdual general build --out {out}' + (f' --preset {preset}' * (preset != 'general'))
+
 def build_general(out='runs/general', resume: bool = False, registry=None, name: str = 'general',
-                  default: bool = True, device=None, progress: bool = True, n: int = 32) -> dict:
-    "Train the preset `general` (resumable), score it on the unseen sets, register it: the card."
+                  default: bool = True, device=None, progress: bool = True, n: int = 32,
+                  preset: str = 'general') -> dict:
+    "Train `preset` (resumable), score it on the unseen sets, register it: the card."
     out = Path(out)
     if not (out / 'model.pt').exists() or resume:
-        argv = ['--preset', 'general', '--out', str(out)] + ['--resume'] * resume
+        argv = ['--preset', preset, '--out', str(out)] + ['--resume'] * resume
         argv += ['--no-progress'] * (not progress) + (['--device', str(device)] if device else [])
         rc = train_main(argv)
         if rc: raise SystemExit(rc)
     P = Predictor.from_checkpoint(out / 'model.pt', device=device)
     sets = unseen_sets(P.cfg, n)
     metrics = score(at_scale(P), sets, masks=ref_masks(baseline('sgbm', P.cfg.max_disp), sets))
-    return register_model(out / 'model.pt', name, registry=registry, command=GENERAL_COMMAND,
-                          metrics=metrics, description=GENERAL_DESCRIPTION, default=default)
+    text = GENERAL_DESCRIPTION.replace('(preset general,', f'(preset {preset},')
+    return register_model(out / 'model.pt', name, registry=registry,
+                          command=build_command(out, preset), metrics=metrics, description=text,
+                          default=default)
+
+# %% ../nbs/19_general.ipynb #673499a7
+def curve_point(run, n: int = 8, device=None) -> dict | None:
+    "Score RUN/checkpoints/last.pt on n pairs per unseen set; appended to RUN/curve.jsonl (once)."
+    run = Path(run)
+    last = run / 'checkpoints' / 'last.pt'
+    if not last.is_file():
+        raise ValueError(f'{last}: no checkpoint yet (start the build first)')
+    ck, cfg = load_checkpoint(last)            # last.pt is replaced atomically: never half-read
+    f, step = run / 'curve.jsonl', ck.get('global_step')
+    seen = [json.loads(l) for l in f.read_text().splitlines() if l.strip()] if f.exists() else []
+    if any(r['global_step'] == step for r in seen):
+        return None
+    P = Predictor.from_checkpoint(last, device=device, precision='fp32')
+    rec = {'global_step': step, 'time': round(time.time(), 1), 'n': n,
+           'scores': score(at_scale(P, 1.0), unseen_sets(cfg, n))}
+    with open(f, 'a') as fh:
+        fh.write(json.dumps(rec) + '\n')
+    return rec
+
+# %% ../nbs/19_general.ipynb #36b14763
+def follow_curve(run, n: int = 8, every: float = 0, device=None) -> list:
+    "Curve points of a (running) build: one now; with `every` > 0, until the build is done."
+    run, recs = Path(run), []
+    while True:
+        done = (run / 'model.pt').exists()
+        rec = curve_point(run, n, device)
+        if rec: recs.append(rec)
+        if every <= 0 or done:
+            return recs
+        time.sleep(every)
 
 # %% ../nbs/19_general.ipynb #9d82429c
 def compare_models(out, n: int = 32, device=None, card: bool = False, registry=None) -> dict:
     "The bundled models, SGM and SGBM on the unseen sets: OUT/eval.json and eval.md (+ the card)."
+    where = f'{describe_hardware()}, float32, bsdual {code_commit()}'   # the code that runs
     cfg = load_general_cfg()
     S, sets = cfg.max_disp, unseen_sets(cfg, n)
     masks = ref_masks(baseline('sgbm', S), sets)
@@ -395,7 +443,6 @@ def compare_models(out, n: int = 32, device=None, card: bool = False, registry=N
              SGBM_ROW.replace('96', str(S)): run(baseline('sgbm', S))}
     out = Path(out); out.mkdir(parents=True, exist_ok=True)
     write_json(out / 'eval.json', table)
-    where = f'{describe_hardware()}, float32, bsdual {code_commit()}'
     (out / 'eval.md').write_text(
         f'Measured on {where}.\n\n**All pixels** (> 1 / > 3 px, a hole counts as an error):'
         '\n\n' + score_markdown(table)
@@ -411,20 +458,32 @@ def load_general_cfg():
     "The preset `general` (the unseen sets are drawn at its size and S)."
     return load_preset('general')
 
-# %% ../nbs/19_general.ipynb #aa6169dd
-def general_parser():
-    "`bsdual general build | evaluate | study | proxy`."
-    import argparse
-    p = argparse.ArgumentParser(prog='bsdual general', description='The bundled generalisation '
-                                'model: train and register it, compare it on unseen domains, '
-                                'measure adaptation.')
-    sub = p.add_subparsers(dest='cmd', required=True)
+# %% ../nbs/19_general.ipynb #f4d7f399
+def _build_parsers(sub):
+    "The subparsers `build` and `curve` of `bsdual general` (in `sub`): (build, curve)."
     b = sub.add_parser('build', help='train (resumable), score and register the model')
     b.add_argument('--out', default='runs/general', help='run folder [runs/general]')
     b.add_argument('--resume', action='store_true', help='continue an interrupted run')
     b.add_argument('--registry', default=None, help='registry folder [the package models/]')
     b.add_argument('--name', default='general')
     b.add_argument('--no-default', action='store_true', help='do not make it the default model')
+    b.add_argument('--preset', default='general', help='the preset to train [general]')
+    c = sub.add_parser('curve', help="score a build's last checkpoint on the unseen sets")
+    c.add_argument('--out', default='runs/general', help='the run folder of the build')
+    c.add_argument('--n', type=int, default=8, help='pairs per synthetic set [8]')
+    c.add_argument('--every', type=float, default=0,
+                   help='seconds between points while the build runs [0: one point]')
+    return b, c
+
+# %% ../nbs/19_general.ipynb #aa6169dd
+def general_parser():
+    "`bsdual general build | curve | evaluate | study | proxy`."
+    import argparse
+    p = argparse.ArgumentParser(prog='bsdual general', description='The bundled generalisation '
+                                'model: train and register it, compare it on unseen domains, '
+                                'measure adaptation.')
+    sub = p.add_subparsers(dest='cmd', required=True)
+    b, c = _build_parsers(sub)
     e = sub.add_parser('evaluate', help='the registered models and SGM on the unseen test sets')
     e.add_argument('--out', default='experiments/general')
     e.add_argument('--n', type=int, default=32, help='pairs per synthetic test set [32]')
@@ -445,7 +504,7 @@ def general_parser():
         q.add_argument('--epochs', type=int, default=2)
         q.add_argument('--pairs', type=int, default=80, help='pairs of the target folder [80]')
     x.set_defaults(epochs=1)                   # the proxy study's pre-registered length
-    for q in (b, e, s, x):
+    for q in (b, c, e, s, x):
         q.add_argument('--device', default=None)
     for q in (b, s, x):
         q.add_argument('--no-progress', action='store_true')
@@ -468,12 +527,17 @@ def _general(argv) -> int:
     a = general_parser().parse_args(argv)
     if a.cmd == 'build':
         card = build_general(a.out, a.resume, a.registry, a.name, not a.no_default, a.device,
-                             not a.no_progress)
+                             not a.no_progress, preset=a.preset)
         print(format_card(card))
+    elif a.cmd == 'curve':
+        if a.n < 1 or a.every < 0: raise ValueError('--n must be >= 1 and --every >= 0')
+        for r in follow_curve(a.out, a.n, a.every, a.device):
+            print(r['global_step'], {k: v['out3_holes'] for k, v in r['scores'].items()})
     elif a.cmd == 'evaluate':
         if a.n < 1: raise ValueError(f'--n {a.n}: must be >= 1')
         t = compare_models(a.out, a.n, device=a.device, card=a.card)
-        print(score_markdown(t) + '\n\n' + score_markdown(t, on='ref'))
+        print(score_markdown(t) + '\n\n' + score_markdown(t, on='ref') + '\n\n'
+              + sgbm_markdown(t, [next(iter(t))]))
     elif a.cmd == 'proxy':
         _proxy_cmd(a)
     else:

@@ -139,10 +139,18 @@ def code_commit() -> str:
 
 # %% ../nbs/23_models.ipynb #6de1450c
 def _log_facts(log: Path) -> dict:
-    "Wall time (first to last record) and device of a run's log.jsonl."
+    "Wall time (summed over the run's sessions), sessions and device of a run's log.jsonl."
     recs = [json.loads(l) for l in log.read_text().splitlines() if l.strip()]
+    recs = [r for r in recs if isinstance(r.get('time'), (int, float))]
+    spans, first, last = [], None, None
+    for r in recs:
+        if r.get('event') in ('start', 'resume') and first is not None:
+            spans.append(last - first); first = None
+        first = r['time'] if first is None else first
+        last = r['time']
+    if first is not None: spans.append(last - first)
+    out = {'wall_time_s': round(sum(spans), 1), 'sessions': len(spans)} if spans else {}
     start = [r for r in recs if r.get('event') == 'start']
-    out = {'wall_time_s': round(recs[-1]['time'] - recs[0]['time'], 1)} if recs else {}
     if start:
         out['device'] = start[0].get('device')
     return out

@@ -207,6 +207,25 @@ def test_photometric_shift_shared_and_reflective_before_it(cfg):
     assert warp_mae(y, y['disp']) > 0.01
 
 
+def test_random_camera_off_keeps_every_draw_and_on_keeps_the_geometry(cfg):
+    from bsdual.config import ConfigError
+    base = SyntheticStereo(4, cfg.synth_h, cfg.synth_w, cfg.max_disp, seed=8, noise=0.0)
+    off, on = cfg.replace(camera_p=0.0, vignette_max=0.9), cfg.replace(camera_p=1.0)
+    for i in range(len(base)):
+        a, b = AugmentedDataset(base, cfg, seed=2)[i], AugmentedDataset(base, off, seed=2)[i]
+        assert all(torch.equal(a[k], b[k]) for k in a if isinstance(a[k], torch.Tensor))
+        c = AugmentedDataset(base, on, seed=2)[i]
+        assert torch.equal(a['disp'], c['disp']) and a['flipped'] == c['flipped']
+        assert not torch.equal(a['left'], c['left'])
+        assert 0 <= float(c['left'].min()) and float(c['left'].max()) <= 1
+    loader = lambda w: next(iter(DataLoader(AugmentedDataset(base, on, seed=2), batch_size=4,
+                                            num_workers=w, collate_fn=collate)))
+    assert torch.equal(loader(0)['left'], loader(2)['left'])
+    for k, v in (('camera_p', 1.5), ('vignette_max', 1.0), ('cast_max', -0.1), ('blur_max', 9)):
+        with pytest.raises(ConfigError, match=k):
+            load_preset('tiny', **{k: v})
+
+
 # ---------------------------------------------------------------- bad input
 def test_bad_input_to_augment(cfg):
     s = SyntheticStereo(1, cfg.synth_h, cfg.synth_w, cfg.max_disp, seed=6)[0]

@@ -8,8 +8,10 @@ contents, a notebook-source link, captioned figures, no code wider than the page
 and no equation cut off (wide ones scroll); every name a lesson documents shown with its code;
 figures numbered, with captions unique on their page; and at a phone's width (400 px) no page wider
 than the screen.
-Screenshots for a person: `_docs_shots/lesson.png` (the UG lesson), `_docs_shots/figure.png`, and
-lesson 08 whole at 1400 and 400 px (`_docs_shots/lesson08-1400.png`, `lesson08-400.png`).
+Every paper lesson shows objectives, equations, code beside its names, a figure, a summary and
+exercises. Screenshots for a person: `_docs_shots/lesson.png` (the UG lesson),
+`_docs_shots/figure.png`, and every paper lesson whole at 1400 and 400 px
+(`_docs_shots/lessonNN-1400.png`, `lessonNN-400.png`).
 
 Chromium is the Debian package (`apt-get install -y chromium chromium-driver`), driven by playwright
 (never `playwright install`); `CHROMIUM=/path` names another. Without it the tests skip with that
@@ -343,15 +345,40 @@ def test_no_page_is_wider_than_a_phone(narrow):
     assert not problems, f'{len(problems)} pages overflow at 400 px:\n' + '\n'.join(problems)
 
 
+PAPER_LESSONS = ('01', '03', '04', '05', '06', '07', '08', '09', '10', '11', '15')
+
+
+def _paper_lessons(crawl) -> dict:
+    "The paper lessons' pages by number, as the crawl saw them."
+    return {m.group(1): p for p, i in crawl.items()
+            if (m := LESSON.match(i['h1'])) and m.group(1) in PAPER_LESSONS}
+
+
+def test_every_paper_lesson_has_every_part(crawl):
+    "Objectives, the paper's equations, code beside each name, a figure, a summary and exercises."
+    pages = _paper_lessons(crawl)
+    assert sorted(pages) == sorted(PAPER_LESSONS), f'paper lessons found: {sorted(pages)}'
+    missing = []
+    for n, p in sorted(pages.items()):
+        i = crawl[p]
+        parts = {'objectives': 'In this lesson' in i['prose'], 'equations': i['math'] > 0,
+                 'code': any(e['shown'] for e in i['apiEntries']),
+                 'figure': any(f['ok'] for f in i['figures']),
+                 'summary': 'Summary' in i['prose'], 'exercises': 'Exercises' in i['prose']}
+        missing += [f'{n}: no {k}' for k, ok in parts.items() if not ok]
+    assert not missing, '\n'.join(missing)
+
+
 def test_screenshots_at_both_widths(crawl, browser):
-    "A paper lesson (08) at 1400 and 400 px, the whole page, for a person to look at."
+    "Every paper lesson at 1400 and 400 px, the whole page, for a person to look at."
     SHOTS.mkdir(exist_ok=True)
-    lesson = next(p for p in crawl if crawl[p]['h1'].startswith('08 · '))
-    for w in (1400, 400):
-        page = browser.new_page()
-        page.set_viewport_size({'width': w, 'height': 900})
-        page.goto(lesson.as_uri())
-        page.evaluate(MATHJAX)
-        page.screenshot(path=str(SHOTS / f'lesson08-{w}.png'), full_page=True)
-        page.close()
-        assert (SHOTS / f'lesson08-{w}.png').stat().st_size > 10_000
+    for n, lesson in sorted(_paper_lessons(crawl).items()):
+        for w in (1400, 400):
+            page = browser.new_page()
+            page.set_viewport_size({'width': w, 'height': 900})
+            page.goto(lesson.as_uri())
+            page.evaluate(MATHJAX)
+            shot = SHOTS / f'lesson{n}-{w}.png'
+            page.screenshot(path=str(shot), full_page=True)
+            page.close()
+            assert shot.stat().st_size > 10_000, f'{shot.name}: {shot.stat().st_size} bytes'

@@ -116,10 +116,31 @@ def test_build_registers_an_existing_run(tmp_path):
     assert (tmp_path / 'reg' / 'g-test.json').is_file()
 
 
+def test_curve_points_once_per_checkpoint(tmp_path):
+    import bsdual
+    from pathlib import Path
+    from bsdual.general import curve_point, follow_curve
+    run = tmp_path / 'run'
+    with pytest.raises(ValueError, match='no checkpoint yet'):
+        curve_point(run, n=1)
+    (run / 'checkpoints').mkdir(parents=True)
+    shutil.copy(Path(bsdual.__file__).parent / 'models' / 'tiny-demo.pt', run / 'checkpoints' / 'last.pt')
+    rec = curve_point(run, n=1)
+    assert set(rec['scores']) == {'endoscopic test', 'unseen textures', 'another endoscope',
+                                  'Middlebury Motorcycle'}
+    assert 0 <= rec['scores']['unseen textures']['out3_holes'] <= 100
+    assert curve_point(run, n=1) is None                      # the same step is scored once
+    shutil.copy(run / 'checkpoints' / 'last.pt', run / 'model.pt')
+    assert follow_curve(run, n=1, every=3600) == []           # the build is done: no wait
+    assert len((run / 'curve.jsonl').read_text().splitlines()) == 1
+
+
 @pytest.mark.parametrize('argv, msg', [
     (['study', '--pairs', '3'], '--pairs'),
     (['study', '--seeds', 'x'], '--seeds'),
     (['evaluate', '--n', '0'], '--n'),
+    (['curve', '--n', '0'], '--n'),
+    (['curve', '--out', '/nonexistent/run'], 'no checkpoint yet'),
 ])
 def test_cli_bad_input(argv, msg, capsys):
     assert general_main(argv) == 2
