@@ -20,182 +20,25 @@ from .data import (FlyingShapes, HELD_OUT_TEXTURES, Interleave, NaturalShapes,
 from .datasets import get_dataset, synthetic_dataset
 from .dual import predict_pair
 from .experiments import auroc, parse_seeds
-from .metrics import disparity_metrics, summarize, to_numpy
+from .metrics import summarize
 from .models import (MODELS_ENV, code_commit, default_model, describe_hardware, format_card,
                            list_models, model_card, model_path, models_dir, register_model,
                            update_card, write_json)
 from .pairs import write_disp
 from .predict import Predictor, evaluate, load_checkpoint
 from .rectify import to_u8
-from .scale import predict_scaled
 from .train import train_main
+from .unseen import (OTHER_CAMERA, SGBM_ROW, OtherEndoscope, at_scale, eval_summary,
+                           motorcycle_pair, ref_masks, score, score_markdown, sgbm_markdown,
+                           unseen_sets, vs_sgbm)
 
 # %% auto #0
-__all__ = ['OTHER_CAMERA', 'SGBM_ROW', 'STUDY_KEYS', 'GENERAL_COMMAND', 'GENERAL_DESCRIPTION', 'PROXY_ARMS', 'PROXY_METRICS',
-           'PROXY_REFS', 'OtherEndoscope', 'motorcycle_pair', 'unseen_sets', 'at_scale', 'ref_masks', 'score',
-           'score_markdown', 'vs_sgbm', 'sgbm_markdown', 'eval_summary', 'write_pairs', 'adaptation_study',
-           'adaptation_control', 'teachers', 'summarize_study', 'control_summary', 'control_markdown', 'study_markdown',
-           'build_command', 'build_general', 'curve_point', 'follow_curve', 'compare_models', 'load_general_cfg',
-           'general_parser', 'general_main', 'card_metrics', 'models_parser', 'models_main', 'held_scores',
-           'fp32_method', 'proxy_study', 'collect_proxy', 'proxy_summary', 'proxy_markdown', 'proxy_findings']
-
-# %% ../nbs/19_general.ipynb #e54bfc5d
-OTHER_CAMERA = dict(cast=(1.12, 0.92, 0.78), gamma=0.8, vignette=0.45, blur=0.9, noise=0.03,
-                    jpeg=55, disp_range=(0.3, 0.95))
-
-class OtherEndoscope(Dataset):
-    "Synthetic endoscopic scenes through another camera (`OTHER_CAMERA`); ground truth unchanged."
-    def __init__(self, n: int, height: int, width: int, max_disp: float, seed: int = 0,
-                 labelled: bool = True, camera: dict | None = None):
-        self.cam = {**OTHER_CAMERA, **(camera or {})}
-        self.base = SyntheticStereo(n, height, width, max_disp, seed=seed, labelled=labelled,
-                                    noise=0.0, disp_range=self.cam['disp_range'])
-        self.seed, self.labelled = int(seed), labelled
-
-    def __len__(self): return len(self.base)
-
-    def view(self, img: torch.Tensor, rng) -> torch.Tensor:
-        "One view [3, H, W] through the camera: cast, gamma, vignetting, blur, noise, JPEG."
-        c = self.cam
-        x = img.numpy().transpose(1, 2, 0) * np.asarray(c['cast'], np.float32)
-        h, w = x.shape[:2]
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-        r2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / ((w / 2) ** 2 + (h / 2) ** 2)
-        x = np.clip(x, 0, 1) ** c['gamma'] * (1 - c['vignette'] * r2)[..., None]
-        x = cv2.GaussianBlur(x, (0, 0), c['blur'])
-        x = np.clip(x + c['noise'] * rng.standard_normal(x.shape).astype(np.float32), 0, 1)
-        q = [cv2.IMWRITE_JPEG_QUALITY, c['jpeg']]
-        ok, buf = cv2.imencode('.jpg', (x * 255 + 0.5).astype(np.uint8), q)
-        x = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED).astype(np.float32) / 255
-        return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))
-
-    def __getitem__(self, i: int) -> dict:
-        "Sample i: the scene of SyntheticStereo(seed) seen by the other camera."
-        s = dict(self.base[i])
-        rng = np.random.default_rng([self.seed, i % len(self), 9])
-        s['left'], s['right'] = self.view(s['left'], rng), self.view(s['right'], rng)
-        s['name'] = s['name'].replace('synthetic', 'otherscope')
-        return s
-
-# %% ../nbs/19_general.ipynb #d9c004e9
-def motorcycle_pair() -> dict:
-    "The Middlebury Motorcycle pair of scikit-image (741 x 500), a sample dict with ground truth."
-    import skimage.data
-    left, right, disp = skimage.data.stereo_motorcycle()
-    t = lambda a: torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1)).astype(np.float32)
-                                   / 255)                          # [3, H, W] in [0, 1]
-    valid = np.isfinite(disp) & (disp > 0)
-    d = torch.from_numpy(np.where(valid, disp, 0).astype(np.float32))       # [H, W], 0 = unknown
-    return dict(left=t(left), right=t(right), disp=d, valid=torch.from_numpy(valid),
-                name='middlebury_motorcycle')
-
-# %% ../nbs/19_general.ipynb #4c34f71f
-def unseen_sets(cfg, n: int = 32) -> dict:
-    "The test sets of the card: name -> dataset (none of them seen in training)."
-    h, w, S, s0 = cfg.synth_h, cfg.synth_w, cfg.max_disp, cfg.seed * 1000
-    return {'endoscopic test': synthetic_dataset('test', cfg=cfg, n=n),
-            'unseen textures': NaturalShapes(n, h, w, S, seed=s0 + 500, textures=HELD_OUT_TEXTURES,
-                                             natural=1.0),
-            'another endoscope': OtherEndoscope(n, h, w, S, seed=s0 + 600),
-            'Middlebury Motorcycle': [motorcycle_pair()]}
-
-# %% ../nbs/19_general.ipynb #e568f91d
-def at_scale(P, scale='auto'):
-    "A method (left, right) -> disparity [H, W] that predicts with `predict_scaled` (lesson 22)."
-    def run(l, r):
-        return predict_scaled(P, l, r, scale, warn=False)['disp'].numpy().astype(np.float32)
-    return run
-
-# %% ../nbs/19_general.ipynb #81a023ab
-def _pair_scores(d, s: dict, mask=None) -> dict:
-    "One pair: EPE, > 1 / > 3 px (holes as errors), density; the same on the pixels of `mask`."
-    valid = to_numpy(s['valid'], bool)                              # [H, W]
-    m = disparity_metrics(d, s['disp'], valid)
-    r = {'epe': m['mae'], 'out1_holes': m['out1_holes'], 'out3': m['out3'],
-         'out3_holes': m['out3_holes'], 'density': m['density']}
-    if mask is not None:
-        q = disparity_metrics(d, s['disp'], valid & mask)
-        r.update(epe_ref=q['mae'], out1_ref=q['out1_holes'], out3_ref=q['out3_holes'],
-                 ref_density=100.0 * float(mask[valid].mean()) if valid.any() else math.nan)
-    return r
-
-# %% ../nbs/19_general.ipynb #f42e3ce2
-def ref_masks(ref, sets: dict, limit: int | None = None) -> dict:
-    "Per set, one bool mask [H, W] per pair: where the method `ref` gives a disparity."
-    out = {}
-    for k, ds in sets.items():
-        n = len(ds) if limit is None else min(limit, len(ds))
-        out[k] = [np.isfinite(ref(ds[i]['left'], ds[i]['right'])) for i in range(n)]
-    return out
-
-# %% ../nbs/19_general.ipynb #6255398b
-def score(method, sets: dict, limit: int | None = None, masks: dict | None = None) -> dict:
-    "Per set: mean EPE, > 1 / > 3 px (holes as errors), density, pairs; on `masks` too if given."
-    out = {}
-    for k, ds in sets.items():
-        n = len(ds) if limit is None else min(limit, len(ds))
-        if n == 0 or 'disp' not in ds[0]:
-            raise ValueError(f'score: the set {k!r} has no labelled pairs')
-        rows = [_pair_scores(method(ds[i]['left'], ds[i]['right']), ds[i],
-                             None if masks is None else masks[k][i]) for i in range(n)]
-        s = summarize(rows)
-        out[k] = {m: round(v['mean'], 3 if m.startswith('epe') else 2) for m, v in s.items()}
-        out[k]['n'] = n
-    return out
-
-# %% ../nbs/19_general.ipynb #33539d78
-def score_markdown(table: dict, on: str = 'all') -> str:
-    "A markdown table per method and set: all pixels (on='all') or the reference's (on='ref')."
-    first = next(iter(table.values()))
-    sets = list(first)
-    rows = ['| method | ' + ' | '.join(f'{k} (n = {first[k]["n"]})' for k in sets) + ' |',
-            '|---|' + '---|' * len(sets)]
-    def cell(v):
-        if on == 'ref':
-            return f'{v["epe_ref"]:.2f} px, {v["out1_ref"]:.1f} / {v["out3_ref"]:.1f} %'
-        dense = f' ({v["density"]:.0f} % dense)' if v['density'] < 99.95 else ''
-        return f'{v["out1_holes"]:.1f} / {v["out3_holes"]:.1f} %' + dense
-    for m, r in table.items():
-        if on == 'ref' and 'epe_ref' not in next(iter(r.values())):
-            continue
-        rows.append(f'| {m} | ' + ' | '.join(cell(r[k]) for k in sets) + ' |')
-    return '\n'.join(rows)
-
-# %% ../nbs/19_general.ipynb #dcfab6a7
-SGBM_ROW = 'SGBM, post-filters (OpenCV, S = 96)'
-
-def vs_sgbm(table: dict, row: str) -> dict:
-    "Per set and rate (> 1, > 3 px, holes as errors): row - SGBM in points, and who wins."
-    g, s = table[row], table[SGBM_ROW]
-    return {k: {m: {'model': g[k][m], 'sgbm': s[k][m], 'gap': round(g[k][m] - s[k][m], 2),
-                    'wins': g[k][m] < s[k][m]} for m in ('out1_holes', 'out3_holes')}
-            for k in g}
-
-# %% ../nbs/19_general.ipynb #3f09201a
-def sgbm_markdown(table: dict, rows) -> str:
-    "Rows of `table` against SGBM (post-filters, holes as errors) per set: > 1 and > 3 px, gaps."
-    head = ['| model | set | > 1 px (%): model / SGBM (gap) | > 3 px (%): model / SGBM (gap) |',
-            '|---|---|---|---|']
-    cell = lambda r: f"{r['model']:.1f} / {r['sgbm']:.1f} ({r['gap']:+.1f})"
-    return '\n'.join(head + [f"| {row} | {k} | {cell(v['out1_holes'])} | {cell(v['out3_holes'])} |"
-                             for row in rows for k, v in vs_sgbm(table, row).items()])
-
-# %% ../nbs/19_general.ipynb #13c81684
-def eval_summary(table: dict) -> str:
-    "What to expect from the bundled model, in sentences from `compare_models`'s table."
-    row = next(k for k in table if k.startswith('general') and k.endswith('scale 1'))
-    g, s, v = table[row], table[SGBM_ROW], vs_sgbm(table, row)
-    mb, f = 'Middlebury Motorcycle', lambda x, d=1: f'{x:.{d}f}'
-    won = lambda m: sum(r[m]['wins'] for r in v.values())
-    return (f"Against OpenCV's SGBM with its post-filters, holes counted as errors, the bundled "
-            f"model (scale 1) has fewer > 3 px errors on {won('out3_holes')} of the {len(v)} "
-            f"test sets and fewer > 1 px errors on {won('out1_holes')}. Near its training "
-            f"domain it is good ({f(g['endoscopic test']['epe'], 2)} px EPE on unseen synthetic "
-            f"endoscopic scenes); on the real {mb} pair it has "
-            f"{f(g[mb]['out1_holes'])} % / {f(g[mb]['out3_holes'])} % of pixels wrong by > 1 / "
-            f"> 3 px against SGBM's {f(s[mb]['out1_holes'])} % / {f(s[mb]['out3_holes'])} %, "
-            f"and on the pixels SGBM keeps it errs by {f(g[mb]['epe_ref'])} px against SGBM's "
-            f"{f(s[mb]['epe_ref'])} px.")
+__all__ = ['STUDY_KEYS', 'GENERAL_COMMAND', 'GENERAL_DESCRIPTION', 'PROXY_ARMS', 'PROXY_METRICS', 'PROXY_REFS', 'write_pairs',
+           'adaptation_study', 'adaptation_control', 'teachers', 'summarize_study', 'control_summary',
+           'control_markdown', 'study_markdown', 'build_command', 'build_general', 'curve_point', 'follow_curve',
+           'compare_models', 'load_general_cfg', 'general_parser', 'general_main', 'card_metrics', 'models_parser',
+           'models_main', 'held_scores', 'fp32_method', 'proxy_study', 'collect_proxy', 'proxy_summary',
+           'proxy_markdown', 'proxy_findings']
 
 # %% ../nbs/19_general.ipynb #1898e7b7
 def write_pairs(ds, root, n: int | None = None) -> Path:
@@ -403,25 +246,28 @@ def curve_point(run, n: int = 8, device=None) -> dict | None:
     if not last.is_file():
         raise ValueError(f'{last}: no checkpoint yet (start the build first)')
     ck, cfg = load_checkpoint(last)            # last.pt is replaced atomically: never half-read
-    f, step = run / 'curve.jsonl', ck.get('global_step')
+    prog = ck.get('progress') or {}                     # a training checkpoint's position
+    f, step = run / 'curve.jsonl', prog.get('global_step', ck.get('global_step'))
     seen = [json.loads(l) for l in f.read_text().splitlines() if l.strip()] if f.exists() else []
     if any(r['global_step'] == step for r in seen):
         return None
     P = Predictor.from_checkpoint(last, device=device, precision='fp32')
-    rec = {'global_step': step, 'time': round(time.time(), 1), 'n': n,
+    rec = {'global_step': step, 'stage': prog.get('stage'), 'time': round(time.time(), 1), 'n': n,
            'scores': score(at_scale(P, 1.0), unseen_sets(cfg, n))}
     with open(f, 'a') as fh:
         fh.write(json.dumps(rec) + '\n')
     return rec
 
 # %% ../nbs/19_general.ipynb #36b14763
-def follow_curve(run, n: int = 8, every: float = 0, device=None) -> list:
-    "Curve points of a (running) build: one now; with `every` > 0, until the build is done."
+def follow_curve(run, n: int = 8, every: float = 0, device=None, echo=None) -> list:
+    "Curve points of a (running) build: one now; with `every` > 0, until it is done (`echo` each)."
     run, recs = Path(run), []
     while True:
         done = (run / 'model.pt').exists()
         rec = curve_point(run, n, device)
-        if rec: recs.append(rec)
+        if rec:
+            recs.append(rec)
+            if echo: echo(rec)
         if every <= 0 or done:
             return recs
         time.sleep(every)
@@ -531,8 +377,9 @@ def _general(argv) -> int:
         print(format_card(card))
     elif a.cmd == 'curve':
         if a.n < 1 or a.every < 0: raise ValueError('--n must be >= 1 and --every >= 0')
-        for r in follow_curve(a.out, a.n, a.every, a.device):
-            print(r['global_step'], {k: v['out3_holes'] for k, v in r['scores'].items()})
+        show = lambda r: print(r['global_step'], {k: v['out3_holes'] for k, v in
+                                                 r['scores'].items()}, flush=True)
+        follow_curve(a.out, a.n, a.every, a.device, echo=show)
     elif a.cmd == 'evaluate':
         if a.n < 1: raise ValueError(f'--n {a.n}: must be >= 1')
         t = compare_models(a.out, a.n, device=a.device, card=a.card)

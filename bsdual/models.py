@@ -153,6 +153,9 @@ def _log_facts(log: Path) -> dict:
     start = [r for r in recs if r.get('event') == 'start']
     if start:
         out['device'] = start[0].get('device')
+    hw = [r['hardware'] for r in recs if r.get('event') in ('start', 'resume') and 'hardware' in r]
+    if hw:
+        out['hardware'] = '; '.join(dict.fromkeys(hw))         # each machine once, in order
     return out
 
 # %% ../nbs/23_models.ipynb #99dd3387
@@ -236,7 +239,8 @@ def register_model(
         'size_bytes': dst.stat().st_size,
         'description': description,
         **facts,
-        'hardware': hardware or f"{facts.get('device', 'cpu')} on {describe_hardware()}",
+        'hardware': hardware or f"{facts.get('device', 'cpu')} on "
+                                f"{facts.get('hardware') or describe_hardware()}",
         'command': command,
         'metrics': metrics or {},
         'date': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),

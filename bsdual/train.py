@@ -29,6 +29,7 @@ from .engine import (DATASETS, DiskFullError, DistBatchNorm, DistContext, EpochI
 from . import fast  # appendix 90 (called as fast.x, so that a test can patch it)
 from .losses import full_loss, gt_valid, head_weights, self_loss, value_loss
 from .metrics import disparity_metrics
+from .models import describe_hardware    # lesson 23: each session's machine, in the log
 from .precision import resolve_precision
 from .steps import *   # lesson 10, re-exported from here
 from .steps import (STAGES, STAGE_ID, HalvingLR, NonFiniteLossError, branch_seeds,
@@ -318,12 +319,12 @@ def _start_or_resume(t: Trainer, cfg: Config, stages, ck):
     "Log the start, or restore `ck`'s progress: the index of the first stage to run."
     if ck is None:
         t.log.write('start', config=cfg.to_dict(), run=t.run, device=str(t.ctx.device),
-                    precision=str(t.precision))
+                    precision=str(t.precision), hardware=describe_hardware())
         return 0
     p = ck['progress']
     set_rng_state(ck['rng'])
     t.global_step, t.history = p['global_step'], list(ck['history'])
-    t.log.write('resume', **p)
+    t.log.write('resume', **p, hardware=describe_hardware())      # the machine may differ
     return stages.index(p['stage']) + (1 if p['stage_done'] else 0)
 
 # %% ../nbs/25_training_run.ipynb #ce375cac

@@ -132,7 +132,13 @@ def test_curve_points_once_per_checkpoint(tmp_path):
     assert curve_point(run, n=1) is None                      # the same step is scored once
     shutil.copy(run / 'checkpoints' / 'last.pt', run / 'model.pt')
     assert follow_curve(run, n=1, every=3600) == []           # the build is done: no wait
-    assert len((run / 'curve.jsonl').read_text().splitlines()) == 1
+    ck = torch.load(run / 'model.pt', weights_only=False)   # a training checkpoint: its progress
+    torch.save({**ck, 'progress': {'stage': 'warmup', 'global_step': 7}},
+               run / 'checkpoints' / 'last.pt')
+    point = curve_point(run, n=1)
+    assert point['global_step'] == 7 and point['stage'] == 'warmup'
+    assert curve_point(run, n=1) is None
+    assert len((run / 'curve.jsonl').read_text().splitlines()) == 2
 
 
 @pytest.mark.parametrize('argv, msg', [

@@ -21,14 +21,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-CHECKED = ['03_features', '04_cost_volume', '05_denet', '06_confnet', '07_unimodal', '08_losses',
-           '09_dual', '11_metrics', '12_baselines', '13_reconstruction', '01_data', '02_datasets',
-           '10_training', '14_predict', '15_experiments', '17_authors', '19_general',
-           '91_precision', '97_analysis', '98_claim', '90_fast', '92_engineering',
-           '94_formats',
-           '95_surgical', '96_stereo_sets',
-           '00_config', '16_cli', '93_renderer', '99_decisions', '18_owndata',
-           '20_rectify', '21_pairs', '22_scale', '23_models', '24_adapt', '25_training_run']
+CHECKED = sorted(p.stem for p in (ROOT / 'nbs').glob('[0-9][0-9]_*.ipynb'))   # every lesson
 MAX_LINES, MAX_COLS = 40, 100
 _DIRECTIVE = re.compile(r'^\s*#\|\s*([\w-]+)')
 _HIDDEN_EXPORT = ('export', 'exporti')

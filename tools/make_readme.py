@@ -32,7 +32,7 @@ def general_summary() -> str:
     f = ROOT / 'experiments' / 'general' / 'eval.json'
     if not f.is_file(): return '(no result file: experiments/general/eval.json)'
     sys.path.insert(0, str(ROOT))
-    from bsdual.general import eval_summary
+    from bsdual.unseen import eval_summary
     return eval_summary(json.loads(f.read_text()))
 
 def render(nb_path=ROOT / 'nbs' / 'index.ipynb') -> str:
