@@ -25,10 +25,10 @@ from .predict import Predictor, load_checkpoint
 from .train import build_model, supervised_loss, unsupervised_loss
 
 # %% auto #0
-__all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'PROXY_KEYS', 'LATER_KEYS', 'N_BINS', 'ROUND2_SEEDS', 'study_config',
-           'reliability', 'score_model', 'teacher_quality', 'gradient_norms', 'diagnose_seed', 'command_line',
-           'point_dir', 'run_seed', 'collect', 'collect_round2', 'write_results', 'load_results', 'report_markdown',
-           'claim_parser', 'claim_main']
+__all__ = ['ARMS', 'REGIMES', 'PRESET', 'PRECISION', 'PROXY_KEYS', 'CAMERA_KEYS', 'LATER_KEYS', 'N_BINS', 'ROUND2_SEEDS',
+           'study_config', 'reliability', 'score_model', 'teacher_quality', 'gradient_norms', 'diagnose_seed',
+           'command_line', 'point_dir', 'run_seed', 'collect', 'collect_round2', 'write_results', 'load_results',
+           'report_markdown', 'claim_parser', 'claim_main']
 
 # %% ../nbs/98_claim.ipynb #a2c15ae4
 ARMS = {
@@ -46,7 +46,9 @@ REGIMES = {'in_domain': dict(), 'shift': dict(synth_label_domain='shapes')}
 PRESET, PRECISION = 'tiny', 'fp32'          # float32: the same numbers on every CPU class
 PROXY_KEYS = {'proxy': 'none', 'proxy_weight': 1.0, 'proxy_lr_tol': 1.0,   # added during round
               'proxy_uniqueness': 15}         # 2 (lesson 24): no claim run uses proxy labels
-LATER_KEYS = {'pseudo_threshold': 0.0, **PROXY_KEYS}   # added after round 1, at its value
+CAMERA_KEYS = {'camera_p': 0.0, 'vignette_max': 0.5, 'cast_max': 0.15,   # added during round 2
+               'blur_max': 1.0}               # (lesson 01): camera_p = 0, the others then unread
+LATER_KEYS = {'pseudo_threshold': 0.0, **PROXY_KEYS, **CAMERA_KEYS}   # after round 1, at value
 
 # %% ../nbs/98_claim.ipynb #7c2a765a
 def study_config(regime: str, seed: int, **over) -> Config:

@@ -4,7 +4,7 @@ import dataclasses, json, subprocess, sys
 from pathlib import Path
 import pytest
 
-from bsdual.claim import ARMS, LATER_KEYS, PROXY_KEYS, REGIMES, load_results, readme_summary, report_markdown
+from bsdual.claim import ARMS, CAMERA_KEYS, LATER_KEYS, PROXY_KEYS, REGIMES, load_results, readme_summary, report_markdown
 from bsdual.config import Config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -65,8 +65,9 @@ def test_round2_points_record_commit_every_key_and_the_command(results):
     for p in ran:
         assert p['commits'] and all(len(c) >= 40 and not c.endswith('+dirty') for c in p['commits'])
         assert p['commands'] and all(c.startswith('python -m bsdual.claim run') for c in p['commands'])
-        for arm, cfg in p['config'].items():                  # proxy keys: added later
-            assert set(cfg) >= fields - {'name'} - set(PROXY_KEYS), arm
-            assert all(cfg.get(k, v) == v for k, v in PROXY_KEYS.items()), arm
+        later = {**PROXY_KEYS, **CAMERA_KEYS}
+        for arm, cfg in p['config'].items():                  # proxy, camera keys: added later
+            assert set(cfg) >= fields - {'name'} - set(later), arm
+            assert all(cfg.get(k, v) == v for k, v in later.items()), arm
             assert cfg['precision'] == 'fp32', arm
 
