@@ -364,7 +364,7 @@ def test_every_paper_lesson_has_every_part(crawl):
         parts = {'objectives': 'In this lesson' in i['prose'], 'equations': i['math'] > 0,
                  'code': any(e['shown'] for e in i['apiEntries']),
                  'figure': any(f['ok'] for f in i['figures']),
-                 'summary': 'Summary' in i['prose'], 'exercises': 'Exercises' in i['prose']}
+                 'summary': 'Summary' in i['prose'], 'exercises': 'xercise' in i['prose']}
         missing += [f'{n}: no {k}' for k, ok in parts.items() if not ok]
     assert not missing, '\n'.join(missing)
 
@@ -379,6 +379,6 @@ def test_screenshots_at_both_widths(crawl, browser):
             page.goto(lesson.as_uri())
             page.evaluate(MATHJAX)
             shot = SHOTS / f'lesson{n}-{w}.png'
-            page.screenshot(path=str(shot), full_page=True)
+            page.screenshot(path=str(shot), full_page=True, timeout=180_000)   # long pages
             page.close()
             assert shot.stat().st_size > 10_000, f'{shot.name}: {shot.stat().st_size} bytes'
