@@ -9,7 +9,7 @@ import numpy as np
 import cv2
 import torch
 from torch.utils.data import Dataset
-from .data import HELD_OUT_TEXTURES, NaturalShapes, SyntheticStereo
+from .data import HELD_OUT_TEXTURES, NaturalShapes, SyntheticStereo, vignette_gain
 from .datasets import synthetic_dataset
 from .metrics import disparity_metrics, summarize, to_numpy
 from .scale import predict_scaled
@@ -37,10 +37,8 @@ class OtherEndoscope(Dataset):
         "One view [3, H, W] through the camera: cast, gamma, vignetting, blur, noise, JPEG."
         c = self.cam
         x = img.numpy().transpose(1, 2, 0) * np.asarray(c['cast'], np.float32)
-        h, w = x.shape[:2]
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-        r2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / ((w / 2) ** 2 + (h / 2) ** 2)
-        x = np.clip(x, 0, 1) ** c['gamma'] * (1 - c['vignette'] * r2)[..., None]
+        gain = vignette_gain(*x.shape[:2], c['vignette']).numpy()        # lesson 01's lens
+        x = np.clip(x, 0, 1) ** c['gamma'] * gain[..., None]
         x = cv2.GaussianBlur(x, (0, 0), c['blur'])
         x = np.clip(x + c['noise'] * rng.standard_normal(x.shape).astype(np.float32), 0, 1)
         q = [cv2.IMWRITE_JPEG_QUALITY, c['jpeg']]
