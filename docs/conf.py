@@ -66,6 +66,11 @@ if _repo:  # the repository button in the header, where pyproject.toml names the
     html_theme_options |= {'repository_url': _repo, 'use_repository_button': True}
 html_context = {'default_mode': 'light'}  # else the theme logs "invalid theme mode" on file://
 html_static_path = ['_static']
+# The images of multi-panel figures with a stacked copy for phones (an HTML <picture>), which
+# tools/build_docs.py writes there: copied beside the pages as they are.
+_extra = Path(os.environ.get('BSDUAL_DOCS_ROOT') or Path(__file__).resolve().parent.parent)
+_extra = _extra / '_docs_exec' / '_extra'
+html_extra_path = [str(_extra)] if _extra.is_dir() else []
 html_css_files = ['bsdual.css']
 html_copy_source = False
 html_show_sourcelink = False

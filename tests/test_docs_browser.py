@@ -7,7 +7,7 @@ UG lesson, previous/next walk the whole course in notebook order, lessons have a
 contents, a notebook-source link, captioned figures, no code wider than the page (long lines wrap)
 and no equation cut off (wide ones scroll); every name a lesson documents shown with its code;
 figures numbered, with captions unique on their page; and at a phone's width (400 px) no page wider
-than the screen.
+than the screen, and each figure of panels side by side shown stacked, fitting and legible.
 Every paper lesson shows objectives, equations, code beside its names, a figure, a summary and
 exercises. Screenshots for a person: `_docs_shots/lesson.png` (the UG lesson),
 `_docs_shots/figure.png`, and every paper lesson whole at 1400 and 400 px
@@ -63,6 +63,8 @@ READ_PAGE = '''() => {
       caption: (f.querySelector('figcaption') || {}).innerText || '', alt: (img(f) || {}).alt || '',
       ok: !!img(f) && img(f).complete && img(f).naturalWidth > 0})),
     prose: prose.innerText,
+    pictures: all('article picture.bsdual-stacked img').map(i =>   // the wide image shown here
+      i.complete && i.naturalWidth > 0 && i.currentSrc.endsWith(i.getAttribute('src'))),
     warnings: all('article div.admonition.warning, article div.warning').length,
     brand: (document.querySelector('.navbar-brand') || {}).innerText || '',
     tableLinks: all('article table a[href]').map(a => a.href),
@@ -169,7 +171,15 @@ NARROW = '''() => ({width: document.documentElement.scrollWidth, view: window.in
       const r = e.getBoundingClientRect();
       return r.width > 0 && r.right > window.innerWidth + 1
         && !e.closest('.highlight, mjx-container, .table-wrapper, .cell_output, pre, table');
-    }).slice(0, 3).map(e => e.tagName + ': ' + (e.innerText || '').slice(0, 50))})'''
+    }).slice(0, 3).map(e => e.tagName + ': ' + (e.innerText || '').slice(0, 50)),
+  stacked: [...document.querySelectorAll('article picture.bsdual-stacked')].map(p => {
+      const img = p.querySelector('img'), src = p.querySelector('source');
+      const box = p.closest('figure') || p.parentElement, r = img.getBoundingClientRect();
+      return {chosen: img.currentSrc.endsWith(src.getAttribute('srcset')),
+              loaded: img.complete && img.naturalWidth > 0, shown: r.width,
+              css: +src.getAttribute('width'), src: src.getAttribute('srcset'),
+              fits: r.right <= box.getBoundingClientRect().right + 1
+                    && box.scrollWidth <= box.clientWidth + 1}; })})'''
 
 
 @pytest.fixture(scope='module')
@@ -343,6 +353,28 @@ def test_no_page_is_wider_than_a_phone(narrow):
     problems = [f'{_rel(p)}: page {n["width"]} px wide at {n["view"]} px; e.g. {n["wide"]}'
                 for p, n in narrow.items() if n['width'] > n['view'] + 1 or n['wide']]
     assert not problems, f'{len(problems)} pages overflow at 400 px:\n' + '\n'.join(problems)
+
+
+# The course's smallest figure text is 11 pt at 100 px per inch (bsdual/course.mplstyle); shown
+# at `scale` times its size it reads 11 * 100 / 96 * scale pt: >= 9 pt needs scale >= 0.79.
+MIN_SCALE = 9 / (11 * 100 / 96)
+
+
+def test_multi_panel_figures_stack_on_a_phone(crawl, narrow):
+    "Panels side by side show one under another at 400 px, fit the column, and stay legible."
+    wide = [ok for i in crawl.values() for ok in i['pictures']]
+    assert len(wide) >= 20, f'only {len(wide)} multi-panel figures with a stacked copy'
+    assert all(wide), f'{wide.count(False)} pictures do not show their wide image on a desktop'
+    problems = [f'{_rel(p)}: {f["src"]}: ' + ', '.join(
+                    k for k, bad in (('not chosen', not f['chosen']),
+                                     ('not loaded', not f['loaded']),
+                                     ('does not fit', not f['fits']),
+                                     (f'shown at {f["shown"] / f["css"]:.2f} of its size',
+                                      f['shown'] < MIN_SCALE * f['css'])) if bad)
+                for p, n in narrow.items() for f in n['stacked']
+                if not (f['chosen'] and f['loaded'] and f['fits']
+                        and f['shown'] >= MIN_SCALE * f['css'])]
+    assert not problems, f'{len(problems)} stacked figures at 400 px:\n' + '\n'.join(problems)
 
 
 PAPER_LESSONS = ('01', '03', '04', '05', '06', '07', '08', '09', '10', '11', '15')

@@ -70,6 +70,10 @@ def _nb(cells):
 
 FIG = ('import matplotlib.pyplot as plt\n'
        'fig, ax = plt.subplots(figsize=(3, 2)); ax.plot([0, 1, 0]); plt.show()')
+PANELS = ('import matplotlib.pyplot as plt\n'   # wider than a phone: a stacked copy too
+          'fig, ax = plt.subplots(1, 3, figsize=(9, 2.5), sharey=True)\n'
+          'for i, a in enumerate(ax): a.plot([0, i, 0]); a.set_title(f"panel {i}")\n'
+          'plt.show()')
 LESSON = [
     ('markdown', '# A lesson\n\n> With a figure and $x^2$.'),
     ('code', '#| default_exp core'),
@@ -83,6 +87,8 @@ LESSON = [
     ('markdown', '## The curve\n\nA bent line drawn by matplotlib. It has three points.'),
     ('code', FIG),
     ('code', '#| fig-cap: A caption given in the cell\n' + FIG),
+    ('markdown', '## Three panels'),
+    ('code', PANELS),
     ('code', '#| output: false\nprint("output-false-text")')]
 
 
@@ -163,10 +169,19 @@ def test_builder_renders_a_project(project):
     # figures: PNG files, numbered, captioned by `#| fig-cap` or else by their section's heading
     # (never by the sentence above, which the page already shows)
     caps = re.findall(r'<figcaption>\s*<p><span class="caption-text">(.*?)</span>', lesson, re.S)
-    assert caps == ['Figure 1. The curve', 'Figure 2. A caption given in the cell']
+    assert caps == ['Figure 1. The curve', 'Figure 2. A caption given in the cell',
+                    'Figure 3. Three panels']
     imgs = re.findall(r'<img alt="([^"]*)"[^>]*src="(_images/[^"]+\.png)"', lesson)
     assert len(imgs) == 2 and not any(alt.startswith('<Figure') for alt, _ in imgs)
     assert all((site / src).read_bytes()[:8] == b'\x89PNG\r\n\x1a\n' for _, src in imgs)
+    # panels side by side: a <picture> whose stacked copy a phone shows (tools/stack_figures.py)
+    pics = re.findall(r'<picture class="bsdual-stacked"><source media="\(max-width: 760px\)" '
+                      r'srcset="([^"]+)" width="(\d+)" height="(\d+)"><img src="([^"]+)" '
+                      r'alt="Three panels" width="(\d+)" height="(\d+)"></picture>', lesson)
+    assert len(pics) == 1 and lesson.count('<picture') == 1
+    narrow, nw, nh, wide, ww, wh = pics[0]
+    assert all((site / f).read_bytes()[:8] == b'\x89PNG\r\n\x1a\n' for f in (narrow, wide))
+    assert int(nh) > int(wh) and int(nw) < int(ww) / 2   # one panel wide, three tall
     # the notebook source, and the API page with the lesson's symbol linked to it
     m = re.search(r'href="(_downloads/[^"]+/01_lesson\.ipynb)"', lesson)
     assert m and 'Notebook source: nbs/01_lesson.ipynb' in text and (site / m.group(1)).is_file()

@@ -3,9 +3,11 @@
 
 1. Execute. The notebooks are committed without outputs. Each one runs in its own process, in a
    scratch copy `_docs_exec/` (never in `nbs/`), through nbdev-test's runner (`nbdev.test.test_nb`,
-   save=True) with IN_TEST=1, OMP_NUM_THREADS=1, `--jobs` at a time and a budget per notebook. A
-   notebook whose source and `bsdual/*.py`, `*.ini`, `pyproject.toml` are unchanged since its last
-   good run is not run again (`--force` re-runs all; `--no-exec` uses the outputs saved in them).
+   save=True) with IN_TEST=1, OMP_NUM_THREADS=1, `--jobs` at a time and a budget per notebook; a
+   figure of panels side by side also gets a stacked copy for phones (tools/stack_figures.py). A
+   notebook whose source and `bsdual/*.py`, `*.ini`, `pyproject.toml`, tools/stack_figures.py are
+   unchanged since its last good run is not run again (`--force` re-runs all; `--no-exec` uses the
+   outputs saved in them).
 2. Process. nbdev's per-notebook docs step (what `nbdev.serve.proc_nbs` runs: `nbdev.serve_drv.main`
    with `FilterDefaults`) into `_docs_exec/_proc/`: `#| hide`, `#| export` cells go, show_doc comes.
 3. Stage (the glue below). Each processed notebook becomes a myst-nb page in `_docs_exec/_site/`:
@@ -32,6 +34,9 @@ EXEC, PROC, SITE = '_docs_exec', '_docs_exec/_proc', '_docs_exec/_site'
 _ANSI = re.compile(r'\x1B(?:[@-Z\\-_]|\[[0-?]*[ -/]*[@-~])')
 _DIRECTIVE = re.compile(r'^\s*#\|\s*([\w-]+)\s*:\s*(.*?)\s*$')
 _WIDGET = 'application/vnd.jupyter.widget-view+json'
+STACK_BELOW_PX = 760  # below this viewport width a multi-panel figure shows its stacked copy
+EXTRA, FIGURES = '_docs_exec/_extra', '_figures'  # Sphinx's html_extra_path: <picture> images
+sys.path.insert(0, str(Path(__file__).resolve().parent))   # tools/stack_figures.py
 
 
 def _cfg(root: Path):
@@ -50,6 +55,16 @@ def _notebooks(cfg):
 
 
 # ------------------------------------------------------------------ 1-2: execute + process
+def _stack_figures_in(shell_cls):
+    "Each shell `shell_cls` makes also renders a stacked copy of multi-panel figures (phones)."
+    import stack_figures
+    init = shell_cls.__init__
+
+    def __init__(self, *a, **kw):
+        init(self, *a, **kw); stack_figures.install(self)
+    shell_cls.__init__ = __init__
+
+
 def _worker(root: Path, name: str, execute: bool) -> int:
     "Subprocess body: run one staged notebook as nbdev-test does (saving outputs), then process it."
     os.chdir(root)
@@ -57,6 +72,8 @@ def _worker(root: Path, name: str, execute: bool) -> int:
     ok = True
     if execute:
         from nbdev.test import test_nb
+        from execnb.shell import CaptureShell
+        _stack_figures_in(CaptureShell)
         flags = cfg.tst_flags
         flags = flags.split() if isinstance(flags, str) else list(flags or [])
         ok, secs = test_nb(src, skip_flags=flags, basepath=cfg.config_path, save=True,
@@ -121,6 +138,7 @@ def execute_all(cfg, jobs=2, budget=300.0, force=False, execute=True):
     for f in deps + [root / 'pyproject.toml']:
         if '__pycache__' in f.parts: continue
         h.update(str(f.relative_to(root)).encode() + f.read_bytes())
+    h.update((Path(__file__).parent / 'stack_figures.py').read_bytes())   # the stacked copies
     todo, res, mode = [], {}, 'exec' if execute else 'saved'
     for rel in notebooks:
         key = hashlib.sha1(h.hexdigest().encode() + (nbs / rel).read_bytes()).hexdigest()
@@ -233,14 +251,36 @@ def _caption(head, given=''):
     return cap, re.sub(r'[`*_$\\{}]', '', re.sub(r'\[([^\]]*)\]\([^)]*\)', r'\1', cap))
 
 
+def _picture(out, images: dict, alt=''):
+    "An output with a stacked copy (tools/stack_figures.py) -> one HTML <picture> of both."
+    import base64, html
+    from stack_figures import MIME
+    d = out.get('data', {})
+    if MIME not in d or 'image/png' not in d: return out
+    meta = out.get('metadata', {})
+
+    def image(mime):   # -> ' src-ish path', ' width=.. height=..'; the file into `images`
+        png = base64.b64decode(_src(d[mime]))
+        name = f'{FIGURES}/{hashlib.sha1(png).hexdigest()[:16]}.png'
+        images[name] = png
+        m = meta.get(mime, {})
+        return name, ''.join(f' {k}="{m[k]}"' for k in ('width', 'height') if k in m)
+    (narrow, n_size), (wide, w_size) = image(MIME), image('image/png')
+    tag = (f'<picture class="bsdual-stacked"><source media="(max-width: {STACK_BELOW_PX}px)" '
+           f'srcset="{narrow}"{n_size}><img src="{wide}" alt="{html.escape(alt)}"{w_size}>'
+           '</picture>')
+    return {**out, 'data': {'text/html': tag}, 'metadata': {}}
+
+
 def _as_class(md, classes):
     "fastcore prints a class's signature as `def Name(...)`: `class Name(...)` for the classes."
     return re.sub(r'^(```python\n)def (\w+)\(', lambda m: m.group(1) + ('class ' if m.group(2) in
                   classes else 'def ') + m.group(2) + '(', md, flags=re.M)
 
 
-def _stage_nb(nb, page, docs, anchors, src_rel, classes=frozenset()):
-    "One processed notebook -> the myst-nb notebook Sphinx renders."
+def _stage_nb(nb, page, docs, anchors, src_rel, classes=frozenset(), images=None):
+    "One processed notebook -> the myst-nb notebook Sphinx renders (<picture> files into `images`)"
+    images = {} if images is None else images
     rel, doc, kind, title, desc = page
     link = f'{{download}}`Notebook source: {Path(src_rel).parent.name}/{rel} <{src_rel}>`'
     head = f'# {title}\n\n' + (f'> {desc}\n\n' if desc else '') + link
@@ -279,7 +319,8 @@ def _stage_nb(nb, page, docs, anchors, src_rel, classes=frozenset()):
             n_fig += 1                                          # numbered on each page
             meta['mystnb'] = {'figure': {'caption': f'Figure {n_fig}. ' + _md_links(cap, docs,
                                          anchors)}, 'image': {'alt': alt}}
-        keep = [o for o in outs if _WIDGET not in o.get('data', {})]
+        alt = meta.get('mystnb', {}).get('image', {}).get('alt', '')
+        keep = [_picture(o, images, alt) for o in outs if _WIDGET not in o.get('data', {})]
         cells.append({**c, 'source': '\n'.join(lines), 'outputs': keep, 'metadata': meta})
         if len(keep) < len(outs):  # a widget needs a live kernel
             cells.append(_md('*Interactive widget: run this notebook in JupyterLab (`make lab`).*'))
@@ -312,7 +353,7 @@ def stage(cfg, status):
     docs = {p[0].stem: p[1] for p in pages} | {p[1]: p[1] for p in pages}
     mods, anchors = _api(cfg)
     classes = {n for members in mods.values() for n, d, _ in members if d == 'autoclass'}
-    files, exp = {}, {}  # exp: module -> (notebook, page) of the notebook that exports it
+    files, exp, images = {}, {}, {}  # exp: module -> (notebook, page) that exports it
     for page in pages:
         rel, doc = page[0], page[1]
         code = '\n'.join(_src(c['source']) for c in json.loads((nbs / rel).read_text())['cells'])
@@ -320,7 +361,7 @@ def stage(cfg, status):
         if m: exp.setdefault(f'{Path(cfg.lib_path).name}.{m.group(1)}', (rel, doc))
         nb = json.loads((root / PROC / rel).read_text())
         src_rel = os.path.relpath(nbs / rel, site)
-        staged = _stage_nb(nb, page, docs, anchors, src_rel, classes)
+        staged = _stage_nb(nb, page, docs, anchors, src_rel, classes, images)
         files[f'{doc}.ipynb'] = json.dumps(staged, indent=1)
     order = [m for p in pages for m, (_, d) in exp.items() if d == p[1] and m in mods]
     order += sorted(set(mods) - set(order))
@@ -342,6 +383,10 @@ def stage(cfg, status):
         f = site / name
         if f.exists() and f.read_text() == text: continue
         f.parent.mkdir(parents=True, exist_ok=True); f.write_text(text)
+    extra = root / EXTRA                       # the <picture> images, copied beside the pages
+    shutil.rmtree(extra, ignore_errors=True)
+    for name, png in images.items():
+        (extra / name).parent.mkdir(parents=True, exist_ok=True); (extra / name).write_bytes(png)
     return home['cells'][-1]['source']
 
 
