@@ -67,7 +67,7 @@ nbtest: dev
 ## pytest without the browser check (docs-check runs it after building the site once).
 pytest: dev
 	@mkdir -p $(LOGS)
-	set -o pipefail; $(BIN)/python -m pytest -q -rs tests --ignore=tests/test_docs_browser.py \
+	set -o pipefail; $(BIN)/python -m pytest -q -rs --durations=15 tests --ignore=tests/test_docs_browser.py \
 	  | tee $(LOGS)/pytest.log
 
 ## The site in _docs/: notebooks executed (IN_TEST=1, cached in _docs_exec/), processed by nbdev,

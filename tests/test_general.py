@@ -90,13 +90,23 @@ def test_write_pairs_reads_back_as_folder(tmp_path):
     assert torch.allclose(s['disp'][s['valid']], ds[2]['disp'][s['valid']])
 
 
-def test_study_resumes_and_summarises(tmp_path):
-    out = tmp_path / 'study'
-    r = adaptation_study(out, seeds=(0, 1), n_pairs=10, epochs=1, progress=False)
+# The study's machinery on the small bundled model (the general one is slower, not different here);
+# one study serves the tests below.
+STUDY = dict(seeds=(0, 1), model='tiny-demo', n_pairs=6, holdout=3, epochs=1, progress=False)
+
+
+@pytest.fixture(scope='module')
+def study(tmp_path_factory):
+    out = tmp_path_factory.mktemp('general') / 'study'
+    return out, adaptation_study(out, **STUDY)
+
+
+def test_study_resumes_and_summarises(study):
+    out, r = study
     assert r['seeds'] == [0, 1]
     assert (out / 'study.md').read_text().startswith('| signal |')
     stamp = (out / 'seed-0' / 'adapt_report.json').stat().st_mtime_ns
-    r2 = adaptation_study(out, seeds=(0, 1), n_pairs=10, epochs=1, progress=False)
+    r2 = adaptation_study(out, **STUDY)
     assert (out / 'seed-0' / 'adapt_report.json').stat().st_mtime_ns == stamp
     assert r2['rows']['epe']['after'] == r['rows']['epe']['after']
     runs = {s: json.loads((out / f'seed-{s}' / 'adapt_report.json').read_text()) for s in (0, 1)}
@@ -155,11 +165,10 @@ def test_cli_bad_input(argv, msg, capsys):
     assert msg in err
 
 
-def test_control_is_scored_on_the_target(tmp_path):
+def test_control_is_scored_on_the_target(study):
     from bsdual.general import adaptation_control, control_summary
-    out = tmp_path / 'study'
-    r = adaptation_study(out, seeds=(0, 1), n_pairs=10, epochs=1, progress=False)
-    c = adaptation_control(out, seeds=(0, 1), n_pairs=10, epochs=1, progress=False)
+    out, r = study
+    c = adaptation_control(out, **STUDY)
     assert c[0]['scored_on'] == str(out / 'target')
     assert c[0]['unlabelled'] == str(out / 'control' / 'source')
     runs = {s: json.loads((out / f'seed-{s}' / 'adapt_report.json').read_text()) for s in (0, 1)}
