@@ -132,3 +132,14 @@ def test_panels_wider_than_a_phone_are_drawn_smaller_with_the_same_text():
     assert w <= sf.PANEL_IN + 2 * sf.PAD_IN + 0.01       # each panel about 4.6 in at the figure's
     assert np.array_equal(fig.get_size_inches(), size)   # size; the figure itself unchanged
     assert np.array_equal(_png(fig), before)
+
+
+def test_a_figure_legend_comes_last_on_its_own():
+    fig, ax = plt.subplots(1, 2, figsize=(9.5, 3.4), sharey=True, layout='constrained')
+    for a in ax:
+        for j in range(4): a.plot([0, j + 1], label=f'a long legend entry {j}')
+    fig.legend(*ax[0].get_legend_handles_labels(), loc='outside lower center', ncol=2)
+    png, w, h = sf.stacked_png(fig)
+    bands = _rows(png)
+    assert w < 4.8                                       # not the legend beside a whole panel
+    assert (bands[-1][1] - bands[-1][0]) / (2 * fig.dpi) < 1.0   # last: the legend, < 1 in tall

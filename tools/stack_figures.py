@@ -9,11 +9,11 @@ browser shows the stacked one below 760 px.
 Each panel is rendered from the figure itself, the other panels hidden, so nothing is cut or
 redrawn differently, except that a figure whose panels are wider than a phone's column allows
 (`PANEL_IN`) is drawn smaller for its copy: the same text on narrower panels. A panel carries
-what belongs to it on its own: its colorbar, the legends and texts nearest to it, and, where the
+what belongs to it on its own: its colorbar, the figure texts nearest to it, and, where the
 figure left them to the panel's column or row, the column's title, the row's y label and tick
 labels (a grid with shared axes labels only its outer panels), and its subfigure's title or row
-label before its own title.
-The figure is restored afterwards: what the notebook shows is unchanged.
+label before its own title. A figure's legend, which speaks for every panel, comes last, on its
+own. The figure is restored afterwards: what the notebook shows is unchanged.
 """
 from __future__ import annotations
 
@@ -94,14 +94,18 @@ def _sup(f, key):
     return t if t is not None and t.get_visible() and t.get_text() else None
 
 
-def _fig_artists(fig) -> list:
-    "Figure-level texts and legends of the root figure and its subfigures (no sup-titles/labels)."
+def _fig_texts(fig) -> list:
+    "Figure-level texts of the root figure and its subfigures (no sup-titles/labels)."
     out = []
     for f in _figures(fig):
         sups = {id(_sup(f, k)) for k in ('_suptitle', '_supxlabel', '_supylabel')}
         out += [t for t in f.texts if t.get_visible() and t.get_text() and id(t) not in sups]
-        out += [lg for lg in f.legends if lg.get_visible()]
     return out
+
+
+def _fig_legends(fig) -> list:
+    "Figure-level legends (they explain every panel: stacked last, on their own)."
+    return [lg for f in _figures(fig) for lg in f.legends if lg.get_visible()]
 
 
 def _nearest(ext, exts) -> int:
@@ -212,7 +216,7 @@ def _stack(pngs, gap_px) -> bytes:
 
 
 def _owners(fig, axes, r) -> dict:
-    "{artist: panel index} for colorbars, twin axes, figure texts and legends."
+    "{artist: panel index} for colorbars, twin axes and figure texts."
     exts, keys, own = [a.get_tightbbox(r) for a in axes], [_key(a) for a in axes], {}
     for f in _figures(fig):
         for a in f.axes:
@@ -221,7 +225,7 @@ def _owners(fig, axes, r) -> dict:
             if m is not None and getattr(m, 'axes', None) in axes: own[a] = axes.index(m.axes)
             elif _key(a) in keys: own[a] = keys.index(_key(a))                # a twin axes
             elif _is_colorbar(a): own[a] = _nearest(a.get_tightbbox(r), exts)
-    for t in _fig_artists(fig): own[t] = _nearest(_extent(t, r), exts)
+    for t in _fig_texts(fig): own[t] = _nearest(_extent(t, r), exts)
     return own
 
 
@@ -237,12 +241,14 @@ def stacked_png(fig, dpi=None):
     s, pngs = _Saved(), []
     try:
         _lend_labels(axes, where, s)
+        fig_axes = {a for f in _figures(fig) for a in f.axes}
         for k in range(4):        # too wide: a smaller figure, the same text on narrower panels
             fig.canvas.draw()
             r = fig.canvas.get_renderer()
             own = _owners(fig, axes, r)
-            widest = max(_union([_extent(a, r)] + [_extent(o, r) for o, j in own.items() if j == i])
-                         .width for i, a in enumerate(axes)) / fig.dpi
+            widest = max(_union([_extent(a, r)] + [_extent(o, r) for o, j in own.items()
+                                                   if j == i and o in fig_axes])
+                         .width for i, a in enumerate(axes)) / fig.dpi  # text does not shrink
             if widest <= PANEL_IN * 1.001 or k == 3: break
             s.set(fig.get_size_inches, fig.set_size_inches,
                   fig.get_size_inches() * PANEL_IN / widest)
@@ -253,7 +259,9 @@ def stacked_png(fig, dpi=None):
         exts = [a.get_tightbbox(r) for a in axes]
         for t in sups:                              # the root's sup-labels go with the nearest
             if t.figure is fig and t is not head: own[t] = _nearest(_extent(t, r), exts)
-        for a in list(axes) + list(own) + sups: s.set(a.get_visible, a.set_visible, False)
+        legends = _fig_legends(fig)
+        for a in list(axes) + list(own) + sups + legends:
+            s.set(a.get_visible, a.set_visible, False)
 
         def render(group):
             for a in group: a.set_visible(True)
@@ -264,6 +272,7 @@ def stacked_png(fig, dpi=None):
         if head is not None: pngs.append(render([head]))
         for i, a in enumerate(axes):
             pngs.append(render([a] + [o for o, j in own.items() if j == i]))
+        for lg in legends: pngs.append(render([lg]))
     finally:
         s.restore()
     out = _stack(pngs, round(GAP_IN * dpi))
